@@ -1,0 +1,447 @@
+"""The probe file: where the spheres and the stylus tip sit in the probe frame.
+
+A probe file is TOML::
+
+    name = "P5"
+
+    [[sphere]]                        # one table per sphere, at least 3
+    position_mm = [0.0, 40.0, 10.0]   # sphere centre in the probe frame, mm
+    diameter_mm = 12.0
+    uncertainty_mm = 0.005            # optional: 1-sigma per coordinate, mm
+
+    [tip]
+    position_mm = [0.0, 0.0, -120.0]  # centre of the stylus tip ball in the probe frame, mm
+    diameter_mm = 2.0
+
+Spheres are numbered from 0 in file order, the same as the rows of
+`ProbeGeometry.sphere_centres_probe_mm`; every message uses that number. The
+uncertainty is given for every sphere or for none.
+
+A probe is accepted only if the tracker can use it: at least 3 spheres, not
+collinear, no two spheres (or a sphere and the tip ball) overlapping, and all
+pairwise centre distances distinct by a margin, so that a view of only some of
+the spheres still identifies them.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import os
+import re
+import tempfile
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from calibration.config import Table, read_toml
+from measure.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+#: Two pairwise sphere distances closer than this (mm) could be confused in a partial view.
+MIN_DISTANCE_GAP_MM = 1.0
+#: Second over first singular value of the centred sphere centres below this is "collinear":
+#: the roll about the line through the spheres is then not determined.
+MIN_SINGULAR_RATIO = 0.01
+MIN_SPHERES = 3
+
+
+@dataclass(frozen=True, eq=False)
+class ProbeGeometry:
+    """A hand-held probe: its spheres and its stylus tip, in the probe frame.
+
+    Parameters
+    ----------
+    name : str
+        The probe's name, e.g. ``"P5"``.
+    sphere_centres_probe_mm : ndarray, shape (N, 3)
+        Sphere centres in the probe frame, mm. N >= 3.
+    sphere_diameters_mm : ndarray, shape (N,)
+        Sphere diameters, mm.
+    tip_probe_mm : ndarray, shape (3,)
+        Centre of the stylus tip ball in the probe frame, mm.
+    tip_diameter_mm : float
+        Diameter of the stylus tip ball, mm.
+    sphere_uncertainty_mm : ndarray, shape (N,), optional
+        Standard uncertainty (1 sigma, per coordinate) of each sphere centre, mm;
+        None if unknown.
+
+    Notes
+    -----
+    The constructor checks only shapes and types (a caller's bug, `ValueError`).
+    Whether the geometry is usable is checked by `check_probe`, which `load_probe`
+    and `write_probe` call.
+    """
+
+    name: str
+    sphere_centres_probe_mm: np.ndarray
+    sphere_diameters_mm: np.ndarray
+    tip_probe_mm: np.ndarray
+    tip_diameter_mm: float
+    sphere_uncertainty_mm: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str):
+            raise TypeError(f"name must be a string, got {type(self.name).__name__}")
+        centres = _frozen(self.sphere_centres_probe_mm)
+        if centres.ndim != 2 or centres.shape[1] != 3:
+            raise ValueError(f"sphere_centres_probe_mm must have shape (N, 3), got {centres.shape}")
+        n = centres.shape[0]
+        diameters = _frozen(self.sphere_diameters_mm)
+        if diameters.shape != (n,):
+            raise ValueError(f"sphere_diameters_mm must have shape ({n},), got {diameters.shape}")
+        tip = _frozen(self.tip_probe_mm)
+        if tip.shape != (3,):
+            raise ValueError(f"tip_probe_mm must have shape (3,), got {tip.shape}")
+        object.__setattr__(self, "sphere_centres_probe_mm", centres)
+        object.__setattr__(self, "sphere_diameters_mm", diameters)
+        object.__setattr__(self, "tip_probe_mm", tip)
+        object.__setattr__(self, "tip_diameter_mm", float(self.tip_diameter_mm))
+        if self.sphere_uncertainty_mm is not None:
+            unc = _frozen(self.sphere_uncertainty_mm)
+            if unc.shape != (n,):
+                raise ValueError(f"sphere_uncertainty_mm must have shape ({n},), got {unc.shape}")
+            object.__setattr__(self, "sphere_uncertainty_mm", unc)
+
+    @property
+    def n_spheres(self) -> int:
+        return int(self.sphere_centres_probe_mm.shape[0])
+
+    def with_tip(self, tip_probe_mm: np.ndarray) -> "ProbeGeometry":
+        """The same probe with the tip centre replaced (e.g. after a pivot calibration)."""
+        return ProbeGeometry(
+            name=self.name,
+            sphere_centres_probe_mm=self.sphere_centres_probe_mm,
+            sphere_diameters_mm=self.sphere_diameters_mm,
+            tip_probe_mm=np.asarray(tip_probe_mm, dtype=np.float64),
+            tip_diameter_mm=self.tip_diameter_mm,
+            sphere_uncertainty_mm=self.sphere_uncertainty_mm,
+        )
+
+
+def _frozen(a) -> np.ndarray:
+    out = np.array(a, dtype=np.float64, copy=True)
+    out.setflags(write=False)
+    return out
+
+
+def pairwise_distances_mm(centres_probe_mm: np.ndarray) -> dict[tuple[int, int], float]:
+    """Centre-to-centre distance for every pair of spheres.
+
+    Parameters
+    ----------
+    centres_probe_mm : ndarray, shape (N, 3)
+        Sphere centres in the probe frame, mm.
+
+    Returns
+    -------
+    dict
+        ``{(i, j): distance_mm}`` for every ``i < j``.
+    """
+    c = np.asarray(centres_probe_mm, dtype=np.float64)
+    return {(i, j): float(np.linalg.norm(c[i] - c[j]))
+            for i, j in itertools.combinations(range(len(c)), 2)}
+
+
+def check_probe(probe: ProbeGeometry, *, where: str = "probe",
+                min_distance_gap_mm: float = MIN_DISTANCE_GAP_MM,
+                min_singular_ratio: float = MIN_SINGULAR_RATIO) -> None:
+    """Refuse a probe the tracker could not use; the message names the spheres.
+
+    Parameters
+    ----------
+    probe : ProbeGeometry
+    where : str
+        How to name the probe in messages (the file name when loading).
+    min_distance_gap_mm : float
+        Every two pairwise centre distances must differ by at least this, mm.
+    min_singular_ratio : float
+        The second singular value of the centred sphere centres must be at least
+        this fraction of the first (not collinear).
+
+    Raises
+    ------
+    ConfigError
+        With the first problem found: fewer than 3 spheres, a non-finite or
+        non-positive value, collinear spheres, overlapping spheres (or tip), or
+        two pairs of spheres whose distances are closer than the margin.
+    """
+    c = probe.sphere_centres_probe_mm
+    d = probe.sphere_diameters_mm
+    n = probe.n_spheres
+    if not probe.name.strip():
+        raise ConfigError(f"{where}: key 'name': must not be empty")
+    if n < MIN_SPHERES:
+        raise ConfigError(f"{where}: needs at least {MIN_SPHERES} [[sphere]] tables, got {n}")
+    for i in range(n):
+        if not np.all(np.isfinite(c[i])):
+            raise ConfigError(f"{where}: sphere {i}: key 'position_mm': must be finite, got {c[i].tolist()}")
+        if not (math.isfinite(d[i]) and d[i] > 0):
+            raise ConfigError(f"{where}: sphere {i}: key 'diameter_mm': must be positive, got {d[i]!r}")
+        if probe.sphere_uncertainty_mm is not None:
+            u = probe.sphere_uncertainty_mm[i]
+            if not (math.isfinite(u) and u >= 0):
+                raise ConfigError(f"{where}: sphere {i}: key 'uncertainty_mm': must be zero or positive, got {u!r}")
+    if not np.all(np.isfinite(probe.tip_probe_mm)):
+        raise ConfigError(f"{where} [tip]: key 'position_mm': must be finite, got {probe.tip_probe_mm.tolist()}")
+    if not (math.isfinite(probe.tip_diameter_mm) and probe.tip_diameter_mm > 0):
+        raise ConfigError(f"{where} [tip]: key 'diameter_mm': must be positive, got {probe.tip_diameter_mm!r}")
+
+    sv = np.linalg.svd(c - c.mean(axis=0), compute_uv=False)
+    ratio = sv[1] / sv[0] if sv[0] > 0 else 0.0
+    if ratio < min_singular_ratio:
+        raise ConfigError(
+            f"{where}: the {n} sphere centres are (nearly) collinear: singular-value ratio "
+            f"{ratio:.2g} < {min_singular_ratio:g}; the roll about their line would be unknown")
+
+    dist = pairwise_distances_mm(c)
+    for (i, j), dij in dist.items():
+        if dij < (d[i] + d[j]) / 2:
+            raise ConfigError(
+                f"{where}: spheres {i} and {j} overlap: centres {dij:.3f} mm apart, "
+                f"radii add up to {(d[i] + d[j]) / 2:.3f} mm")
+    for i in range(n):
+        dt = float(np.linalg.norm(c[i] - probe.tip_probe_mm))
+        if dt < (d[i] + probe.tip_diameter_mm) / 2:
+            raise ConfigError(f"{where}: sphere {i} overlaps the tip ball: centres {dt:.3f} mm apart")
+
+    pairs = sorted(dist.items(), key=lambda kv: kv[1])
+    for (p, dp), (q, dq) in zip(pairs, pairs[1:]):
+        if dq - dp < min_distance_gap_mm:
+            raise ConfigError(
+                f"{where}: sphere pairs {p[0]}-{p[1]} ({dp:.3f} mm) and {q[0]}-{q[1]} ({dq:.3f} mm) "
+                f"differ by {dq - dp:.3f} mm < {min_distance_gap_mm:g} mm: a partial view would be ambiguous")
+
+
+def load_probe(path: str | Path) -> ProbeGeometry:
+    """Read and check a probe file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The probe TOML file.
+
+    Returns
+    -------
+    ProbeGeometry
+
+    Raises
+    ------
+    ConfigError
+        The file is missing or malformed, a key is missing, unknown or of the
+        wrong type, or the geometry fails `check_probe`; the message names the
+        file, the sphere and the key.
+    """
+    path = Path(path)
+    return probe_from_toml(read_toml(path), where=str(path))
+
+
+def probe_from_toml(data: dict, *, where: str) -> ProbeGeometry:
+    """Build and check a probe from parsed TOML (what `load_probe` does after reading).
+
+    Parameters
+    ----------
+    data : dict
+        The parsed file.
+    where : str
+        How to name the file in messages.
+    """
+    top = Table(data, where)
+    name = top.str("name")
+    sphere_tables = top.tables("sphere")
+    centres, diameters, uncertainties = [], [], []
+    for i, raw in enumerate(sphere_tables):
+        t = Table(raw, f"{where}: sphere {i}")
+        centres.append(t.vector("position_mm", length=3))
+        diameters.append(t.number("diameter_mm", positive=True))
+        uncertainties.append(t.number("uncertainty_mm", None, minimum=0.0)
+                             if t.has("uncertainty_mm") else None)
+        t.finish()
+    given = [u is not None for u in uncertainties]
+    if any(given) and not all(given):
+        missing = given.index(False)
+        raise ConfigError(f"{where}: sphere {missing}: key 'uncertainty_mm': give it for every sphere or for none")
+    tip = top.table("tip")
+    tip_probe_mm = tip.vector("position_mm", length=3)
+    tip_diameter_mm = tip.number("diameter_mm", positive=True)
+    tip.finish()
+    top.finish()
+    probe = ProbeGeometry(
+        name=name,
+        sphere_centres_probe_mm=np.array(centres, dtype=np.float64).reshape(-1, 3),
+        sphere_diameters_mm=np.array(diameters, dtype=np.float64),
+        tip_probe_mm=np.array(tip_probe_mm, dtype=np.float64),
+        tip_diameter_mm=tip_diameter_mm,
+        sphere_uncertainty_mm=np.array(uncertainties, dtype=np.float64) if all(given) else None,
+    )
+    check_probe(probe, where=where)
+    return probe
+
+
+# --- writing -------------------------------------------------------------------------------------
+
+def _toml_float(x: float) -> str:
+    x = float(x)
+    if not math.isfinite(x):
+        raise ValueError(f"cannot write a non-finite number to TOML: {x!r}")
+    return repr(x)  # shortest repr that round-trips; always valid TOML (e.g. 120.0, 1e-05)
+
+
+def _toml_vector(v) -> str:
+    return "[" + ", ".join(_toml_float(x) for x in v) + "]"
+
+
+def _toml_string(s: str) -> str:
+    out = []
+    for ch in s:
+        if ch == '"':
+            out.append('\\"')
+        elif ch == "\\":
+            out.append("\\\\")
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04X}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def format_probe(probe: ProbeGeometry) -> str:
+    """The probe file text for `probe` (what `write_probe` writes)."""
+    lines = [f"name = {_toml_string(probe.name)}", ""]
+    for i in range(probe.n_spheres):
+        lines += [f"[[sphere]]  # sphere {i}",
+                  f"position_mm = {_toml_vector(probe.sphere_centres_probe_mm[i])}",
+                  f"diameter_mm = {_toml_float(probe.sphere_diameters_mm[i])}"]
+        if probe.sphere_uncertainty_mm is not None:
+            lines.append(f"uncertainty_mm = {_toml_float(probe.sphere_uncertainty_mm[i])}")
+        lines.append("")
+    lines += ["[tip]",
+              f"position_mm = {_toml_vector(probe.tip_probe_mm)}",
+              f"diameter_mm = {_toml_float(probe.tip_diameter_mm)}", ""]
+    return "\n".join(lines)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_probe(path: str | Path, probe: ProbeGeometry) -> None:
+    """Write `probe` as a probe file that `load_probe` reads back to the same values.
+
+    Floats are written with the shortest representation that round-trips
+    exactly. The file is replaced atomically.
+
+    Raises
+    ------
+    ConfigError
+        The probe fails `check_probe` (nothing is written).
+    """
+    path = Path(path)
+    check_probe(probe, where=str(path))
+    _write_atomic(path, format_probe(probe))
+
+
+_HEADER = re.compile(r"^\s*\[")
+_TIP_HEADER = re.compile(r"^\s*\[\s*tip\s*\]\s*(#.*)?$")
+_POSITION = re.compile(r"^(\s*)position_mm\s*=")
+
+
+def write_tip(path: str | Path, tip_probe_mm: np.ndarray, *, comment: str | None = None) -> ProbeGeometry:
+    """Replace the tip centre in an existing probe file, keeping everything else.
+
+    The ``position_mm`` line of the ``[tip]`` table is rewritten in place, so
+    comments and layout survive; the edited text is parsed and checked before
+    it replaces the file. If the table is laid out so that the line cannot be
+    found (e.g. an inline ``tip = {...}``), the whole file is rewritten with
+    `write_probe` instead and a warning is logged (comments are then lost).
+
+    Parameters
+    ----------
+    path : str or Path
+        An existing, valid probe file.
+    tip_probe_mm : ndarray, shape (3,)
+        New centre of the tip ball in the probe frame, mm.
+    comment : str, optional
+        A note put after the new value on the same line (e.g. how it was calibrated).
+
+    Returns
+    -------
+    ProbeGeometry
+        The probe as now written.
+
+    Raises
+    ------
+    ConfigError
+        The file does not load, or the new tip makes it invalid (nothing is written).
+    """
+    path = Path(path)
+    tip = np.asarray(tip_probe_mm, dtype=np.float64)
+    if tip.shape != (3,):
+        raise ValueError(f"tip_probe_mm must have shape (3,), got {tip.shape}")
+    old = load_probe(path)
+    new = old.with_tip(tip)
+    check_probe(new, where=str(path))
+    text = path.read_text(encoding="utf-8")
+    edited = _replace_tip_line(text, tip, comment)
+    if edited is not None:
+        try:
+            again = probe_from_toml(tomllib.loads(edited), where=str(path))
+        except (tomllib.TOMLDecodeError, ConfigError):
+            again = None
+        if again is not None and _same(again, new):
+            _write_atomic(path, edited)
+            return again
+        log.warning("%s: in-place edit of [tip] did not give the expected probe; rewriting the file "
+                    "(comments are lost)", path)
+    else:
+        log.warning("%s: no 'position_mm = ...' line under [tip]; rewriting the file (comments are lost)", path)
+    write_probe(path, new)
+    return new
+
+
+def _replace_tip_line(text: str, tip: np.ndarray, comment: str | None) -> str | None:
+    lines = text.splitlines(keepends=True)
+    in_tip = False
+    for k, line in enumerate(lines):
+        if _HEADER.match(line):
+            in_tip = bool(_TIP_HEADER.match(line.rstrip("\r\n")))
+            continue
+        m = _POSITION.match(line)
+        if in_tip and m:
+            # The value may span lines: take lines until the brackets balance.
+            end, depth = k, 0
+            while end < len(lines):
+                code = lines[end].split("#", 1)[0]
+                depth += code.count("[") - code.count("]")
+                if depth <= 0:
+                    break
+                end += 1
+            if end >= len(lines):
+                return None
+            newline = "\r\n" if lines[end].endswith("\r\n") else "\n"
+            note = "  # " + " ".join(comment.split()) if comment else ""
+            lines[k:end + 1] = [f"{m.group(1)}position_mm = {_toml_vector(tip)}{note}{newline}"]
+            return "".join(lines)
+    return None
+
+
+def _same(a: ProbeGeometry, b: ProbeGeometry) -> bool:
+    return (a.name == b.name
+            and np.array_equal(a.sphere_centres_probe_mm, b.sphere_centres_probe_mm)
+            and np.array_equal(a.sphere_diameters_mm, b.sphere_diameters_mm)
+            and np.array_equal(a.tip_probe_mm, b.tip_probe_mm)
+            and a.tip_diameter_mm == b.tip_diameter_mm
+            and ((a.sphere_uncertainty_mm is None and b.sphere_uncertainty_mm is None)
+                 or (a.sphere_uncertainty_mm is not None and b.sphere_uncertainty_mm is not None
+                     and np.array_equal(a.sphere_uncertainty_mm, b.sphere_uncertainty_mm))))

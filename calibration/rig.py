@@ -1,0 +1,127 @@
+"""Camera rig files: load, validate, write.
+
+A rig file is TOML with one ``[[camera]]`` table per camera; the first camera is
+the reference. See ``configs/rig.toml`` for an example and
+``docs/conventions.md`` for the frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from calibration.camera import DISTORTION_LENGTHS, Camera
+from calibration.config import Table, read_toml
+from measure.errors import ConfigError
+
+_ROTATION_TOL = 1e-6
+
+
+@dataclass(frozen=True, eq=False)
+class Rig:
+    """Calibrated cameras sharing one world frame (mm)."""
+
+    cameras: tuple[Camera, ...]
+    units: str = "mm"
+
+    def __post_init__(self) -> None:
+        if not self.cameras:
+            raise ValueError("a rig needs at least one camera")
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+    def __iter__(self):
+        return iter(self.cameras)
+
+    def __getitem__(self, index: int) -> Camera:
+        return self.cameras[index]
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(cam.name for cam in self.cameras)
+
+    def camera(self, name: str) -> Camera:
+        for cam in self.cameras:
+            if cam.name == name:
+                return cam
+        raise KeyError(name)
+
+
+def _camera_from_table(table: Table, index: int) -> Camera:
+    name = table.str("name", f"camera{index}")
+    width = table.integer("width", positive=True)
+    height = table.integer("height", positive=True)
+    fx = table.number("fx", positive=True)
+    fy = table.number("fy", positive=True)
+    cx = table.number("cx")
+    cy = table.number("cy")
+    dist = table.vector("dist", [0.0] * 5, length=DISTORTION_LENGTHS)
+    rotation = np.array(table.matrix("rotation", 3, 3, [[1, 0, 0], [0, 1, 0], [0, 0, 1]]))
+    translation = np.array(table.vector("translation", [0.0, 0.0, 0.0], length=3))
+    table.finish()
+    ortho = np.abs(rotation @ rotation.T - np.eye(3)).max()
+    if ortho > _ROTATION_TOL:
+        raise table.error("rotation", f"not orthonormal (|R R^T - I| = {ortho:.2e})")
+    if np.linalg.det(rotation) < 0:
+        raise table.error("rotation", "is a reflection (det R = -1), not a rotation")
+    return Camera(
+        name=name, width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy,
+        dist=np.array(dist), rotation=rotation, translation_mm=translation,
+        dist_length=len(dist),
+    )
+
+
+def load_rig(path: str | Path) -> Rig:
+    """Read and validate a rig file; any problem is a `ConfigError` naming file, camera and key."""
+    path = Path(path)
+    top = Table(read_toml(path), str(path))
+    units = top.str("units", "mm", choices=("mm",))
+    raw_cameras = top.tables("camera")
+    top.finish()
+    cameras = []
+    for index, raw in enumerate(raw_cameras):
+        label = raw.get("name", index) if isinstance(raw, dict) else index
+        cameras.append(_camera_from_table(Table(raw, f"{path}: camera {label!r}"), index))
+    names = [cam.name for cam in cameras]
+    for name in names:
+        if names.count(name) > 1:
+            raise ConfigError(f"{path}: camera name {name!r} is used twice")
+    return Rig(cameras=tuple(cameras), units=units)
+
+
+def _fmt(value: float) -> str:
+    return repr(float(value))
+
+
+def rig_to_toml(rig: Rig) -> str:
+    """The rig as TOML text that `load_rig` reads back to the same numbers."""
+    lines = [f'units = "{rig.units}"', ""]
+    for cam in rig.cameras:
+        dist = cam.dist[: cam.dist_length]
+        lines += [
+            "[[camera]]",
+            f'name = "{cam.name}"',
+            f"width = {cam.width}",
+            f"height = {cam.height}",
+            f"fx = {_fmt(cam.fx)}",
+            f"fy = {_fmt(cam.fy)}",
+            f"cx = {_fmt(cam.cx)}",
+            f"cy = {_fmt(cam.cy)}",
+            "dist = [" + ", ".join(_fmt(d) for d in dist) + "]",
+            "rotation = [" + ", ".join(
+                "[" + ", ".join(_fmt(v) for v in row) + "]" for row in cam.rotation) + "]",
+            "translation = [" + ", ".join(_fmt(v) for v in cam.translation_mm) + "]",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def write_rig(path: str | Path, rig: Rig) -> None:
+    """Write a rig file (atomically: a crash never leaves half a rig)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(rig_to_toml(rig))
+    tmp.replace(path)

@@ -1,0 +1,390 @@
+"""The image of a sphere's centre from the rays through its rim.
+
+Under perspective the rim of a sphere is where the image plane cuts the cone of
+rays tangent to the sphere; the cone's axis is the ray through the centre, so
+the centre's image is the axis' image, not the centre of the rim's ellipse
+(Geng et al. 2019, eq. 1). Every method here takes un-distorted edge rays.
+
+- ``ellipse``: centre of an ellipse fitted to the un-distorted edge points
+  (the traditional estimate, biased by several pixels off-axis);
+- ``cone-linear``: eq. (11) of the paper, linear least squares in
+  ``(x_c, y_c, T_1)`` with ``T_1 K_i = x_i x_c + y_i y_c + f^2``;
+- ``cone-nonlinear``: eq. (8) of the paper, ``min sum (T - T_i)^2``;
+- ``best``: a geometric fit of the cone to the rays, with angular residuals
+
+  .. math::
+
+      r_i = \\angle(\\hat u_i, \\hat a) - \\theta,
+
+  seeded by RANSAC on 3-ray samples (three unit rays fix the plane
+  ``a . u = cos(theta)``), refined by iteratively reweighted least squares
+  with Tukey's biweight, then plain least squares on the inliers; it gives the
+  centre image point, the half-angle, their covariance and the inliers.
+
+References
+----------
+H. Geng, H. Zhao, P. Bu, Y. Ma, Y. Zhuang, Z. Fu, "High accuracy positioning
+method based on 2D imaging for the coordinates of the center of a sphere",
+Laser & Optoelectronics Progress 56(2) (2019) 021501, doi:10.3788/LOP56.021501.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from calibration.camera import Camera
+
+log = logging.getLogger(__name__)
+
+Method = Literal["ellipse", "cone-linear", "cone-nonlinear", "best"]
+METHODS: tuple[str, ...] = ("ellipse", "cone-linear", "cone-nonlinear", "best")
+MIN_EDGE_POINTS = 12
+
+
+@dataclass(frozen=True, eq=False)
+class CentreFit:
+    """A located sphere centre image in one view.
+
+    Attributes
+    ----------
+    method : str
+        Which estimator.
+    axis_cam : ndarray, shape (3,)
+        Unit ray through the sphere's centre, camera frame.
+    half_angle_rad : float
+        Half-angle of the tangent cone (NaN for ``ellipse``).
+    centre_px : ndarray, shape (2,)
+        The centre's image, distorted pixels.
+    cov_centre_px2 : ndarray, shape (2, 2)
+        Covariance of ``centre_px`` (NaN where the method has none).
+    half_angle_std_rad : float
+        Standard deviation of the half-angle.
+    inliers : ndarray of bool, shape (N,)
+        Which edge rays the fit kept.
+    rms_residual_px : float
+        RMS angular residual of the inliers, as pixels at the image centre
+        (angle times the focal length), sqrt(sum r^2 / n_inliers).
+    """
+
+    method: str
+    axis_cam: np.ndarray
+    half_angle_rad: float
+    centre_px: np.ndarray
+    cov_centre_px2: np.ndarray
+    half_angle_std_rad: float
+    inliers: np.ndarray
+    rms_residual_px: float
+
+    def __bool__(self) -> bool:
+        return True
+
+    @property
+    def inlier_count(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+    def distance_mm(self, diameter_mm: float) -> float:
+        """Distance from the optical centre to the sphere's centre, ``R / sin(theta)``."""
+        return 0.5 * diameter_mm / np.sin(self.half_angle_rad)
+
+    def centre_cam_mm(self, diameter_mm: float) -> np.ndarray:
+        """3-D centre in the camera frame from this one view and a known diameter."""
+        return self.axis_cam * self.distance_mm(diameter_mm)
+
+
+@dataclass(frozen=True)
+class FitFailure:
+    """A fit that could not be made; ``reason`` says why. Falsy."""
+
+    method: str
+    reason: str
+
+    def __bool__(self) -> bool:
+        return False
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _angles(axis: np.ndarray, rays: np.ndarray) -> np.ndarray:
+    """Angles (N,) between a unit axis and unit rays (N, 3), precise near zero."""
+    cross = np.linalg.norm(np.cross(rays, axis), axis=1)
+    return np.arctan2(cross, rays @ axis)
+
+
+def _basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    helper = np.array([1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.array([0, 1.0, 0])
+    e1 = _unit(np.cross(axis, helper))
+    return e1, np.cross(axis, e1)
+
+
+def _result(method: str, camera: Camera, axis: np.ndarray, half_angle: float, rays: np.ndarray,
+            inliers: np.ndarray, cov_params: np.ndarray | None) -> CentreFit:
+    """Package a cone (axis, half-angle) with its covariance in (e1, e2, theta) tangent coordinates."""
+    axis = _unit(axis)
+    xy = axis[:2] / axis[2]
+    centre_px = camera.normalised_to_pixels(xy)[0]
+    resid = _angles(axis, rays[inliers]) - half_angle if np.isfinite(half_angle) else np.zeros(0)
+    rms = float(np.sqrt(np.mean(resid ** 2)) * camera.focal_px) if resid.size else float("nan")
+    cov_px = np.full((2, 2), np.nan)
+    theta_std = float("nan")
+    if cov_params is not None:
+        e1, e2 = _basis(axis)
+        # d(xy)/d(axis) of the perspective division, then along the tangent basis.
+        d_div = np.array([[1 / axis[2], 0, -axis[0] / axis[2] ** 2], [0, 1 / axis[2], -axis[1] / axis[2] ** 2]])
+        j_xy = d_div @ np.column_stack([e1, e2])
+        j_px = camera.pixel_jacobian(xy)[0] @ j_xy
+        cov_px = j_px @ cov_params[:2, :2] @ j_px.T
+        theta_std = float(np.sqrt(cov_params[2, 2]))
+    return CentreFit(method=method, axis_cam=axis, half_angle_rad=float(half_angle), centre_px=centre_px,
+                     cov_centre_px2=cov_px, half_angle_std_rad=theta_std, inliers=inliers,
+                     rms_residual_px=rms)
+
+
+# --------------------------------------------------------------------- ellipse
+def fit_ellipse(points: np.ndarray) -> np.ndarray | None:
+    """Conic coefficients ``(a, b, c, d, e, f)`` of an ellipse through points (N, 2).
+
+    Direct least-squares fit (Fitzgibbon et al. 1999) in the numerically stable
+    form of Halir and Flusser (1998), on points centred and scaled first.
+    Returns None when the points do not determine an ellipse.
+    """
+    mean = points.mean(axis=0)
+    scale = np.sqrt(np.mean(np.sum((points - mean) ** 2, axis=1)))
+    if not scale > 0:
+        return None
+    p = (points - mean) / scale
+    x, y = p[:, 0], p[:, 1]
+    d1 = np.column_stack([x * x, x * y, y * y])
+    d2 = np.column_stack([x, y, np.ones_like(x)])
+    s1, s2, s3 = d1.T @ d1, d1.T @ d2, d2.T @ d2
+    try:
+        t = -np.linalg.solve(s3, s2.T)
+    except np.linalg.LinAlgError:
+        return None
+    m = s1 + s2 @ t
+    m = np.array([m[2] / 2, -m[1], m[0] / 2])
+    vals, vecs = np.linalg.eig(m)
+    vecs = np.real(vecs)
+    cond = 4 * vecs[0] * vecs[2] - vecs[1] ** 2
+    good = np.flatnonzero(cond > 0)
+    if good.size == 0:
+        return None
+    a1 = vecs[:, good[0]]
+    a, b, c = a1
+    d, e, f = t @ a1
+    # Undo the normalisation: substitute p = (q - mean) / scale.
+    mx, my, s = mean[0], mean[1], scale
+    A, B, C = a / s**2, b / s**2, c / s**2
+    D = d / s - 2 * A * mx - B * my
+    E = e / s - 2 * C * my - B * mx
+    F = f + A * mx**2 + B * mx * my + C * my**2 - d / s * mx - e / s * my
+    return np.array([A, B, C, D, E, F])
+
+
+def ellipse_centre(conic: np.ndarray) -> np.ndarray:
+    a, b, c, d, e, _ = conic
+    return np.linalg.solve(np.array([[2 * a, b], [b, 2 * c]]), np.array([-d, -e]))
+
+
+def ellipse_centre_px(camera: Camera, rays: np.ndarray) -> np.ndarray | None:
+    """The traditional estimate: centre of the ellipse through the un-distorted rim, distorted pixels."""
+    xy = rays[:, :2] / rays[:, 2:3]
+    pts = np.column_stack([camera.fx * xy[:, 0] + camera.cx, camera.fy * xy[:, 1] + camera.cy])
+    conic = fit_ellipse(pts)
+    if conic is None:
+        return None
+    cu, cv = ellipse_centre(conic)
+    return camera.normalised_to_pixels(np.array([(cu - camera.cx) / camera.fx, (cv - camera.cy) / camera.fy]))[0]
+
+
+# ------------------------------------------------------------------ the paper
+def _paper_coordinates(camera: Camera, rays: np.ndarray) -> tuple[np.ndarray, float]:
+    f = camera.focal_px
+    return f * rays[:, :2] / rays[:, 2:3], f
+
+
+def fit_cone_linear(camera: Camera, rays: np.ndarray) -> CentreFit | FitFailure:
+    """Eq. (11) of Geng et al. (2019): ``P = (A^T A)^{-1} A^T B``.
+
+    Coordinates are the un-distorted image points relative to the principal
+    point in pixels (the paper's ``(x_i, y_i, f)``, with ``f`` the focal length
+    in pixels).
+    """
+    pts, f = _paper_coordinates(camera, rays)
+    k = np.sqrt(np.sum(pts**2, axis=1) + f * f)
+    a = np.column_stack([pts, -k])
+    b = -np.full(len(pts), f * f)
+    sol, _, rank, sv = np.linalg.lstsq(a, b, rcond=None)
+    if rank < 3 or sv[-1] < 1e-9 * sv[0]:
+        return FitFailure("cone-linear", "edge points do not determine a cone (rank-deficient system)")
+    xc, yc, t1 = sol
+    axis = _unit(np.array([xc, yc, f]))
+    cos_t = t1 / np.sqrt(xc * xc + yc * yc + f * f)
+    half = float(np.arccos(np.clip(cos_t, -1, 1)))
+    return _result("cone-linear", camera, axis, half, rays, np.ones(len(rays), bool), None)
+
+
+def fit_cone_nonlinear(camera: Camera, rays: np.ndarray) -> CentreFit | FitFailure:
+    """Eq. (8) of Geng et al. (2019): ``min sum_i (T - T_i(x_c, y_c))^2``, seeded by eq. (11)."""
+    seed = fit_cone_linear(camera, rays)
+    if not seed:
+        return FitFailure("cone-nonlinear", seed.reason)
+    pts, f = _paper_coordinates(camera, rays)
+    k = np.sqrt(np.sum(pts**2, axis=1) + f * f)
+
+    def resid(p):
+        xc, yc, t = p
+        ti = (pts[:, 0] * xc + pts[:, 1] * yc + f * f) / (k * np.sqrt(xc * xc + yc * yc + f * f))
+        return t - ti
+
+    x0 = np.array([*(seed.axis_cam[:2] / seed.axis_cam[2] * f), np.cos(seed.half_angle_rad)])
+    sol = least_squares(resid, x0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    xc, yc, t = sol.x
+    axis = _unit(np.array([xc, yc, f]))
+    return _result("cone-nonlinear", camera, axis, float(np.arccos(np.clip(t, -1, 1))), rays,
+                   np.ones(len(rays), bool), None)
+
+
+# --------------------------------------------------------------- the project's
+def _plane_fit(rays: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Total least-squares plane ``n . u = d`` through unit-ray tips; returns n, d and a conditioning ratio."""
+    mean = rays.mean(axis=0)
+    _, sv, vt = np.linalg.svd(rays - mean, full_matrices=False)
+    n = vt[2]
+    if n @ mean < 0:
+        n = -n
+    return n, float(n @ mean), float(sv[1] / sv[0]) if sv[0] > 0 else 0.0
+
+
+def _gauss_newton(rays: np.ndarray, axis: np.ndarray, half: float, weights: np.ndarray,
+                  iterations: int = 20) -> tuple[np.ndarray, float, np.ndarray]:
+    """Weighted least squares of angular residuals over (axis on the sphere, half-angle)."""
+    jtj = np.eye(3)
+    for _ in range(iterations):
+        e1, e2 = _basis(axis)
+        ang = _angles(axis, rays)
+        r = ang - half
+        s = np.sin(ang)
+        s = np.where(s > 1e-12, s, 1e-12)
+        # d(angle)/d(axis + alpha e) = -(u . e) / sin(angle)
+        jac = np.column_stack([-(rays @ e1) / s, -(rays @ e2) / s, -np.ones(len(rays))])
+        jw = jac * weights[:, None]
+        jtj = jw.T @ jac
+        step = np.linalg.solve(jtj, -jw.T @ r)
+        axis = _unit(axis + step[0] * e1 + step[1] * e2)
+        half += step[2]
+        if np.max(np.abs(step)) < 1e-15:
+            break
+    return axis, half, jtj
+
+
+def fit_cone_robust(camera: Camera, rays: np.ndarray, *, rng: np.random.Generator | None = None,
+                    ransac_iterations: int = 200, inlier_floor_px: float = 0.08,
+                    outlier_px: float = 1.0) -> CentreFit | FitFailure:
+    """The ``best`` method: RANSAC-seeded, Tukey-reweighted geometric cone fit.
+
+    Parameters
+    ----------
+    camera : Camera
+        Gives the focal length that turns angles into pixel-sized tolerances and
+        maps the axis back to pixels.
+    rays : ndarray, shape (N, 3)
+        Unit rays through the un-distorted edge points, camera frame.
+    rng : numpy.random.Generator, optional
+        For the RANSAC samples (seeded with 0 when omitted, so results repeat).
+    ransac_iterations : int
+        3-ray samples to try.
+    inlier_floor_px : float
+        Least inlier tolerance, pixels (the tolerance is 3.5 robust sigmas above it).
+    outlier_px : float
+        Tolerance of the RANSAC consensus, pixels.
+    """
+    n = len(rays)
+    if n < MIN_EDGE_POINTS:
+        return FitFailure("best", f"too few edge points ({n} < {MIN_EDGE_POINTS})")
+    rng = rng if rng is not None else np.random.default_rng(0)
+    f = camera.focal_px
+    n0, d0, cond = _plane_fit(rays)
+    if cond < 1e-3:
+        return FitFailure("best", "edge points lie on a line: no cone through them")
+    best_axis, best_half = n0, float(np.arccos(np.clip(d0, -1, 1)))
+    best_score = np.sum(np.minimum((_angles(best_axis, rays) - best_half) ** 2 * f * f, outlier_px**2))
+    tol2 = outlier_px**2
+    samples = rng.integers(0, n, size=(ransac_iterations, 3))
+    for i, j, k in samples:
+        if i == j or j == k or i == k:
+            continue
+        normal = np.cross(rays[j] - rays[i], rays[k] - rays[i])
+        norm = np.linalg.norm(normal)
+        if norm < 1e-18:
+            continue
+        normal /= norm
+        d = normal @ rays[i]
+        if d < 0:
+            normal, d = -normal, -d
+        half = np.arccos(min(d, 1.0))
+        r2 = (_angles(normal, rays) - half) ** 2 * f * f
+        score = np.sum(np.minimum(r2, tol2))
+        if score < best_score:
+            best_axis, best_half, best_score = normal, half, score
+    axis, half = best_axis, best_half
+    consensus = (_angles(axis, rays) - half) ** 2 * f * f < tol2
+    if np.count_nonzero(consensus) < MIN_EDGE_POINTS:
+        return FitFailure("best", "no consistent rim among the edge points")
+    axis, half, _ = _gauss_newton(rays[consensus], axis, half, np.ones(np.count_nonzero(consensus)))
+    # Tukey biweight IRLS with a robust scale, then least squares on the inliers.
+    for _ in range(10):
+        r_px = (_angles(axis, rays) - half) * f
+        sigma = max(1.4826 * np.median(np.abs(r_px[consensus])), 1e-4)
+        c = max(4.685 * sigma, inlier_floor_px)
+        u = r_px / c
+        w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+        if np.count_nonzero(w) < MIN_EDGE_POINTS:
+            break
+        axis, half, _ = _gauss_newton(rays, axis, half, w, iterations=5)
+        consensus = w > 0
+    r_px = (_angles(axis, rays) - half) * f
+    sigma = max(1.4826 * np.median(np.abs(r_px[consensus])), 1e-4)
+    inliers = np.abs(r_px) < max(3.5 * sigma, inlier_floor_px)
+    if np.count_nonzero(inliers) < MIN_EDGE_POINTS:
+        return FitFailure("best", "too few edge points agree on one rim")
+    axis, half, jtj = _gauss_newton(rays[inliers], axis, half, np.ones(np.count_nonzero(inliers)))
+    resid = _angles(axis, rays[inliers]) - half
+    dof = max(np.count_nonzero(inliers) - 3, 1)
+    cov = np.linalg.inv(jtj) * float(resid @ resid) / dof
+    return _result("best", camera, axis, half, rays, inliers, cov)
+
+
+def fit_centre(camera: Camera, rays: np.ndarray, *, method: Method = "best",
+               rng: np.random.Generator | None = None) -> CentreFit | FitFailure:
+    """Fit the centre image of one sphere from the unit rays (N, 3) through its rim.
+
+    ``ellipse`` returns its centre as a `CentreFit` whose axis is the ray
+    through the ellipse's centre and whose half-angle is NaN.
+    """
+    rays = np.asarray(rays, dtype=np.float64)
+    if rays.ndim != 2 or rays.shape[1] != 3:
+        raise ValueError(f"rays must have shape (N, 3), got {rays.shape}")
+    if len(rays) < MIN_EDGE_POINTS:
+        return FitFailure(method, f"too few edge points ({len(rays)} < {MIN_EDGE_POINTS})")
+    if method == "ellipse":
+        centre = ellipse_centre_px(camera, rays)
+        if centre is None:
+            return FitFailure("ellipse", "edge points do not determine an ellipse")
+        xy = camera.pixels_to_normalised(centre)[0]
+        axis = _unit(np.array([xy[0], xy[1], 1.0]))
+        return CentreFit("ellipse", axis, float("nan"), centre, np.full((2, 2), np.nan), float("nan"),
+                         np.ones(len(rays), bool), float("nan"))
+    if method == "cone-linear":
+        return fit_cone_linear(camera, rays)
+    if method == "cone-nonlinear":
+        return fit_cone_nonlinear(camera, rays)
+    if method == "best":
+        return fit_cone_robust(camera, rays, rng=rng)
+    raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")

@@ -1,0 +1,168 @@
+"""Sub-pixel edge points of a sphere's rim, with their normals.
+
+Edge pixels are the maxima of the gradient along the dominant axis (Canny's
+non-maximum suppression, restricted to a band around the thresholded
+silhouette). Each is then located to sub-pixel precision by the partial-area
+effect (Trujillo-Pino et al. 2013): along the dominant axis, the sum of a
+window of pixel values is linear in the area on either side of the edge, so the
+sums of three adjacent columns (or rows) give the edge as a parabola
+``y = a + b x + c x^2`` across them, exactly for a straight or parabolic edge
+and for any symmetric blur:
+
+.. math::
+
+    S_j = (A + B)(m + \\tfrac12) + (A - B)\\,\\bar h_j, \\qquad
+    \\bar h_j = a + b j + c j^2 + c / 12, \\quad j \\in \\{-1, 0, 1\\}
+
+with ``A`` and ``B`` the levels on either side and ``2m + 1`` the window.
+
+References
+----------
+A. Trujillo-Pino, K. Krissian, M. Aleman-Flores, D. Santana-Cedres,
+"Accurate subpixel edge location based on partial area effect",
+Image and Vision Computing 31 (2013) 72-90, doi:10.1016/j.imavis.2012.10.005.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from probe.detect import Blob
+
+
+@dataclass(frozen=True, eq=False)
+class EdgePoints:
+    """Sub-pixel rim points of one sphere image, distorted pixels.
+
+    ``normals_px`` are unit vectors pointing out of the sphere's silhouette;
+    ``contrast`` is the step across the edge (outside minus inside level,
+    signed by polarity so that it is positive); ``curvature_per_px`` is the
+    signed curvature of the local parabola.
+    """
+
+    points_px: np.ndarray
+    normals_px: np.ndarray
+    contrast: np.ndarray
+    curvature_per_px: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points_px)
+
+    def subset(self, keep: np.ndarray) -> "EdgePoints":
+        return EdgePoints(self.points_px[keep], self.normals_px[keep], self.contrast[keep],
+                          self.curvature_per_px[keep])
+
+
+def _window_half(blur_sigma_px: float) -> int:
+    # The window must reach past the blurred step on both sides, plus one pixel
+    # of slope across the three columns and one of placement error.
+    return int(np.ceil(3.0 * np.hypot(blur_sigma_px, 0.5) + 2.0))
+
+
+def rim_edges(image: np.ndarray, blob: Blob, *, max_blur_sigma_px: float = 1.5,
+              min_contrast_fraction: float = 0.3) -> EdgePoints:
+    """Sub-pixel edge points on the rim of one blob.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W)
+        The whole camera image.
+    blob : Blob
+        Where the sphere is (from `probe.detect.find_blobs`).
+    max_blur_sigma_px : float
+        Largest optical blur the window must tolerate, pixels.
+    min_contrast_fraction : float
+        An edge point's step must be at least this fraction of the blob's
+        inside-to-outside contrast (drops interior shading and faint clutter).
+
+    Returns
+    -------
+    EdgePoints
+        Possibly empty.
+    """
+    m = _window_half(max_blur_sigma_px)
+    pad = m + 3
+    c0, r0, c1, r1 = blob.box
+    e0, f0 = max(c0 - pad, 0), max(r0 - pad, 0)
+    e1, f1 = min(c1 + pad, image.shape[1]), min(r1 + pad, image.shape[0])
+    roi = image[f0:f1, e0:e1].astype(np.float64)
+    mask = np.zeros(roi.shape, dtype=np.uint8)
+    mask[r0 - f0:r1 - f0, c0 - e0:c1 - e0] = blob.mask
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
+    band = (cv2.dilate(mask, kernel) > 0) & ~(cv2.erode(mask, kernel) > 0)
+
+    smooth = cv2.GaussianBlur(roi, (0, 0), 1.0)
+    gx = cv2.Sobel(smooth, cv2.CV_64F, 1, 0, ksize=3)
+    gy = cv2.Sobel(smooth, cv2.CV_64F, 0, 1, ksize=3)
+    mag = np.hypot(gx, gy)
+    contrast = abs(blob.inside_level - blob.outside_level)
+    # A blurred step of height C has a peak Sobel(3) response near 8 C / (sqrt(2 pi) sigma) / ... ;
+    # a relative threshold on the band's own maximum is independent of that constant.
+    band_peak = np.max(mag[band]) if band.any() else 0.0
+    strong = band & (mag > 0.25 * band_peak)
+    vertical = np.abs(gy) >= np.abs(gx)
+
+    h, w = roi.shape
+    inner = np.zeros_like(strong)
+    inner[pad:h - pad, pad:w - pad] = True
+    strong &= inner
+    nms_v = (mag >= np.roll(mag, 1, axis=0)) & (mag > np.roll(mag, -1, axis=0))
+    nms_h = (mag >= np.roll(mag, 1, axis=1)) & (mag > np.roll(mag, -1, axis=1))
+    pick_v = strong & vertical & nms_v
+    pick_h = strong & ~vertical & nms_h
+
+    points, normals, steps, curvs = [], [], [], []
+    for pick, transpose in ((pick_v, False), (pick_h, True)):
+        img = roi.T if transpose else roi
+        rows, cols = np.nonzero(pick.T if transpose else pick)
+        if rows.size == 0:
+            continue
+        out = _pae(img, rows, cols, m)
+        if out is None:
+            continue
+        y_edge, x_edge, slope, curv, level_a, level_b, keep = out
+        # Tangent (1, slope) in (x, y) of this orientation; the normal points from A toward B.
+        nx, ny = -slope, np.ones_like(slope)
+        norm = np.hypot(nx, ny)
+        nx, ny = nx / norm, ny / norm
+        # In this frame A is at smaller y; the outside is A's side when A is the outside level.
+        inside_is_a = (np.abs(level_a - blob.inside_level) < np.abs(level_b - blob.inside_level))
+        sign = np.where(inside_is_a, 1.0, -1.0)
+        nx, ny = nx * sign, ny * sign
+        if transpose:
+            x_edge, y_edge, nx, ny = y_edge, x_edge, ny, nx
+        step = np.abs(level_a - level_b)
+        keep &= step >= min_contrast_fraction * contrast
+        points.append(np.column_stack([x_edge + e0, y_edge + f0])[keep])
+        normals.append(np.column_stack([nx, ny])[keep])
+        steps.append(step[keep])
+        curvs.append(curv[keep])
+    if not points:
+        empty = np.zeros((0, 2))
+        return EdgePoints(empty, empty, np.zeros(0), np.zeros(0))
+    return EdgePoints(np.concatenate(points), np.concatenate(normals), np.concatenate(steps),
+                      np.concatenate(curvs))
+
+
+def _pae(img: np.ndarray, rows: np.ndarray, cols: np.ndarray, m: int):
+    """Partial-area-effect edge along the rows axis at (rows, cols); see the module docstring."""
+    offsets = np.arange(-m, m + 1)
+    rr = rows[:, None] + offsets[None, :]
+    sums = [img[rr, (cols + dc)[:, None]].sum(axis=1) for dc in (-1, 0, 1)]
+    # Levels from the two end rows over five columns: ten pixels each side.
+    cc = cols[:, None] + np.arange(-2, 3)[None, :]
+    level_a = 0.5 * (img[(rows - m)[:, None], cc].mean(axis=1) + img[(rows - m + 1)[:, None], cc].mean(axis=1))
+    level_b = 0.5 * (img[(rows + m)[:, None], cc].mean(axis=1) + img[(rows + m - 1)[:, None], cc].mean(axis=1))
+    diff = level_a - level_b
+    ok = np.abs(diff) > 1e-9
+    diff = np.where(ok, diff, 1.0)
+    h = [(s - (level_a + level_b) * (m + 0.5)) / diff for s in sums]
+    c = 0.5 * (h[0] + h[2] - 2 * h[1])
+    b = 0.5 * (h[2] - h[0])
+    a = h[1] - c / 12.0
+    curvature = 2 * c / (1 + b * b) ** 1.5
+    keep = ok & (np.abs(a) <= 1.0) & (np.abs(b) <= 1.2) & (np.abs(curvature) < 0.5)
+    return rows + a, cols.astype(np.float64), b, curvature, level_a, level_b, keep

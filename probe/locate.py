@@ -1,0 +1,105 @@
+"""One image in, located sphere centres out: blobs, rim edges, un-distortion, centre fit."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration.camera import Camera
+from probe.centre import CentreFit, FitFailure, Method, ellipse_centre_px, fit_centre
+from probe.detect import Blob, Polarity, find_blobs
+from probe.edges import EdgePoints, rim_edges
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class SphereImage:
+    """One sphere located in one view.
+
+    ``rays_cam`` are the unit rays (N, 3) through the un-distorted edge points,
+    in the camera frame, in the order of ``edges``; ``fit.inliers`` indexes both.
+    ``ellipse_centre_px`` is the traditional estimate, always given beside the
+    chosen method's ``fit.centre_px``.
+    """
+
+    blob: Blob
+    edges: EdgePoints
+    rays_cam: np.ndarray
+    fit: CentreFit
+    ellipse_centre_px: np.ndarray
+
+    @property
+    def centre_px(self) -> np.ndarray:
+        return self.fit.centre_px
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """A blob that did not become a located sphere, and why."""
+
+    centre_px: tuple[float, float]
+    reason: str
+
+
+@dataclass(frozen=True, eq=False)
+class ImageResult:
+    """Everything found in one image."""
+
+    spheres: tuple[SphereImage, ...]
+    rejected: tuple[Rejected, ...]
+
+
+def locate_blob(camera: Camera, image: np.ndarray, blob: Blob, *, method: Method = "best",
+                rng: np.random.Generator | None = None) -> SphereImage | Rejected:
+    """Edge points, un-distortion and centre fit for one blob."""
+    where = (float(blob.centre_px[0]), float(blob.centre_px[1]))
+    edges = rim_edges(image, blob)
+    if len(edges) == 0:
+        return Rejected(where, "no edge points on the rim")
+    xy = camera.pixels_to_normalised(edges.points_px)
+    finite = np.all(np.isfinite(xy), axis=1)
+    edges, xy = edges.subset(finite), xy[finite]
+    rays = np.column_stack([xy, np.ones(len(xy))])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    fit = fit_centre(camera, rays, method=method, rng=rng)
+    if not fit:
+        assert isinstance(fit, FitFailure)
+        return Rejected(where, fit.reason)
+    ellipse = fit.centre_px if method == "ellipse" else ellipse_centre_px(camera, rays)
+    if ellipse is None:
+        ellipse = np.full(2, np.nan)
+    return SphereImage(blob=blob, edges=edges, rays_cam=rays, fit=fit, ellipse_centre_px=ellipse)
+
+
+def locate_in_image(camera: Camera, image: np.ndarray, *, method: Method = "best",
+                    polarity: Polarity = "auto", min_radius_px: float = 8.0,
+                    max_radius_px: float | None = None,
+                    rng: np.random.Generator | None = None) -> ImageResult:
+    """Find and locate every sphere image in one camera image.
+
+    Parameters
+    ----------
+    camera : Camera
+        The camera that took the image (size must match).
+    image : ndarray, shape (camera.height, camera.width)
+        Grey image, uint8 or uint16.
+    method : {"ellipse", "cone-linear", "cone-nonlinear", "best"}
+        Centre estimator, see `probe.centre`.
+    """
+    if image.shape != (camera.height, camera.width):
+        raise ValueError(f"image is {image.shape[1]}x{image.shape[0]}, camera {camera.name!r} is "
+                         f"{camera.width}x{camera.height}")
+    spheres, rejected = [], []
+    for blob in find_blobs(image, polarity=polarity, min_radius_px=min_radius_px, max_radius_px=max_radius_px):
+        if blob.touches_border:
+            rejected.append(Rejected((float(blob.centre_px[0]), float(blob.centre_px[1])),
+                                     "cut by the image border"))
+            continue
+        out = locate_blob(camera, image, blob, method=method, rng=rng)
+        (spheres if isinstance(out, SphereImage) else rejected).append(out)
+    for r in rejected:
+        log.info("camera %s: blob at (%.0f, %.0f) left out: %s", camera.name, *r.centre_px, r.reason)
+    return ImageResult(spheres=tuple(spheres), rejected=tuple(rejected))
