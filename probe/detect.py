@@ -44,14 +44,6 @@ def _decimation(min_radius_px: float) -> int:
     return int(np.clip(np.floor(min_radius_px / 3.0), 1, 8))
 
 
-def _candidates(small: np.ndarray, polarity: Literal["bright", "dark"], noise: float, bg: float,
-                full_scale: float) -> np.ndarray:
-    step = max(6.0 * noise, 0.04 * full_scale)
-    if polarity == "bright":
-        return (small > bg + step).astype(np.uint8)
-    return (small < bg - step).astype(np.uint8)
-
-
 def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px: float = 8.0,
                max_radius_px: float | None = None, min_solidity: float = 0.9,
                min_axis_ratio: float = 0.5) -> list[Blob]:
@@ -88,21 +80,37 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
     noise = 1.4826 * float(np.median(np.abs(small - bg))) + 1e-6
     polarities = ("bright", "dark") if polarity == "auto" else (polarity,)
     blobs: list[Blob] = []
+    min_area = 0.4 * np.pi * (min_radius_px / factor) ** 2
+    max_area = 1.2 * np.pi * (max_radius_px / factor) ** 2
+    step = max(6.0 * noise, 0.04 * full_scale)
     for pol in polarities:
-        mask_small = _candidates(small, pol, noise, bg, full_scale)
-        count, _, stats, _ = cv2.connectedComponentsWithStats(mask_small, connectivity=8)
-        min_area = 0.4 * np.pi * (min_radius_px / factor) ** 2
-        max_area = 1.2 * np.pi * (max_radius_px / factor) ** 2
-        for label in range(1, count):
-            x, y, w, h, area = stats[label]
-            if not min_area <= area <= max_area:
-                continue
-            margin = int(0.25 * max(w, h) * factor) + 12
-            box = (max(x * factor - margin, 0), max(y * factor - margin, 0),
-                   min((x + w) * factor + margin, width), min((y + h) * factor + margin, height))
-            blob = _check(image, box, pol, min_radius_px, max_radius_px, min_solidity, min_axis_ratio)
-            if blob is not None:
-                blobs.append(blob)
+        sign = 1.0 if pol == "bright" else -1.0
+        # Work on "brightness above background" so both polarities share one path.
+        lifted = sign * (small - bg)
+        pending = [((0, 0, lifted.shape[1], lifted.shape[0]), step, 0)]
+        while pending:
+            (x0, y0, x1, y1), level, depth = pending.pop()
+            sub = lifted[y0:y1, x0:x1]
+            count, labels, stats, _ = cv2.connectedComponentsWithStats((sub > level).astype(np.uint8), connectivity=8)
+            for label in range(1, count):
+                x, y, w, h, area = stats[label]
+                if area < min_area:
+                    continue
+                x, y = x + x0, y + y0
+                blob = None
+                if area <= max_area:
+                    margin = int(0.25 * max(w, h) * factor) + 12
+                    box = (max(x * factor - margin, 0), max(y * factor - margin, 0),
+                           min((x + w) * factor + margin, width), min((y + h) * factor + margin, height))
+                    blob = _check(image, box, pol, min_radius_px, max_radius_px, min_solidity, min_axis_ratio)
+                if blob is not None:
+                    blobs.append(blob)
+                elif depth < 3:
+                    # A sphere merged with dimmer clutter: split at half the component's own height.
+                    values = sub[y - y0:y - y0 + h, x - x0:x - x0 + w][labels[y - y0:y - y0 + h, x - x0:x - x0 + w] == label]
+                    higher = 0.5 * float(np.percentile(values, 95))
+                    if higher > level + step:
+                        pending.append(((x, y, x + w, y + h), higher, depth + 1))
     blobs.sort(key=lambda b: (b.centre_px[1], b.centre_px[0]))
     return blobs
 

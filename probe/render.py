@@ -213,21 +213,33 @@ def _shade(camera: Camera, centre_cam: np.ndarray, radius: float, box, settings:
 
 
 def _polygon_coverage(polygon: np.ndarray, box, supersample: int) -> np.ndarray:
-    """Fraction of each pixel of ``box`` inside a convex polygon (distorted pixels)."""
+    """Fraction of each pixel of ``box`` inside a convex polygon (distorted pixels).
+
+    Pixels whose centre is more than half a diagonal inside every edge are whole,
+    those as far outside any edge are empty; only the rest are supersampled.
+    """
     c0, r0, c1, r1 = box
-    n = supersample
-    t = (np.arange(n) + 0.5) / n - 0.5
-    cols = (np.arange(c0, c1)[:, None] + t[None, :]).ravel()
-    rows = (np.arange(r0, r1)[:, None] + t[None, :]).ravel()
-    uu, vv = np.meshgrid(cols, rows)
-    inside = np.ones(uu.shape, dtype=bool)
     area2 = np.sum(polygon[:, 0] * np.roll(polygon[:, 1], -1) - np.roll(polygon[:, 0], -1) * polygon[:, 1])
     sign = 1.0 if area2 > 0 else -1.0
-    for p, q in zip(polygon, np.roll(polygon, -1, axis=0)):
-        cross = (q[0] - p[0]) * (vv - p[1]) - (q[1] - p[1]) * (uu - p[0])
-        inside &= sign * cross >= 0
-    h, w = r1 - r0, c1 - c0
-    return inside.reshape(h, n, w, n).mean(axis=(1, 3))
+    edges = [(p, q - p) for p, q in zip(polygon, np.roll(polygon, -1, axis=0))]
+
+    def signed(uu, vv):
+        """Distance inside the polygon (min over edges), pixels."""
+        out = np.full(np.shape(uu), np.inf)
+        for p, d in edges:
+            out = np.minimum(out, sign * (d[0] * (vv - p[1]) - d[1] * (uu - p[0])) / np.hypot(*d))
+        return out
+
+    uu, vv = np.meshgrid(np.arange(c0, c1, dtype=np.float64), np.arange(r0, r1, dtype=np.float64))
+    dist = signed(uu, vv)
+    cover = (dist > 0).astype(np.float64)
+    rr, cc = np.nonzero(np.abs(dist) < 0.75)
+    if rr.size:
+        t = (np.arange(supersample) + 0.5) / supersample - 0.5
+        su, sv = np.meshgrid(t, t)
+        inside = signed(uu[rr, cc][:, None] + su.ravel()[None, :], vv[rr, cc][:, None] + sv.ravel()[None, :]) >= 0
+        cover[rr, cc] = inside.mean(axis=1)
+    return cover
 
 
 def _clip_box(box, camera: Camera):
