@@ -158,9 +158,41 @@ def _pixel_rays(camera: Camera, cols: np.ndarray, rows: np.ndarray) -> np.ndarra
     return rays.reshape(len(rows), len(cols), 3)
 
 
+_BLOCK_PX = 8
+
+
 def _sphere_coverage(camera: Camera, axis: np.ndarray, half_angle: float,
                      box: tuple[int, int, int, int], supersample: int) -> np.ndarray:
-    """Fraction of each pixel of ``box = (c0, r0, c1, r1)`` (exclusive ends) inside the silhouette."""
+    """Fraction of each pixel of ``box = (c0, r0, c1, r1)`` (exclusive ends) inside the silhouette.
+
+    Blocks of 8 x 8 pixels whose corners lie well inside or outside the cone are
+    filled whole; only blocks the rim may cross get exact per-pixel rays.
+    """
+    c0, r0, c1, r1 = box
+    if (c1 - c0) * (r1 - r0) < 160 * 160:
+        return _exact_coverage(camera, axis, half_angle, box, supersample)
+    cols = np.arange(c0, c1 + _BLOCK_PX, _BLOCK_PX)
+    rows = np.arange(r0, r1 + _BLOCK_PX, _BLOCK_PX)
+    corner = _pixel_rays(camera, cols - 0.5, rows - 0.5)
+    ang = np.arccos(np.clip(corner @ axis, -1, 1)) - half_angle
+    quad = np.stack([ang[:-1, :-1], ang[1:, :-1], ang[:-1, 1:], ang[1:, 1:]])
+    span = np.ptp(quad, axis=0)
+    inside = np.all(quad < -1.5 * span, axis=0)
+    outside = np.all(quad > 1.5 * span, axis=0)
+    cover = np.zeros((r1 - r0, c1 - c0))
+    for bi in range(quad.shape[1]):
+        for bj in range(quad.shape[2]):
+            if outside[bi, bj]:
+                continue
+            b = (int(cols[bj]), int(rows[bi]), int(min(cols[bj] + _BLOCK_PX, c1)), int(min(rows[bi] + _BLOCK_PX, r1)))
+            sub = (slice(b[1] - r0, b[3] - r0), slice(b[0] - c0, b[2] - c0))
+            cover[sub] = 1.0 if inside[bi, bj] else _exact_coverage(camera, axis, half_angle, b, supersample)
+    return cover
+
+
+def _exact_coverage(camera: Camera, axis: np.ndarray, half_angle: float,
+                    box: tuple[int, int, int, int], supersample: int) -> np.ndarray:
+    """Coverage of every pixel of ``box`` from exact rays at its pixel corners."""
     c0, r0, c1, r1 = box
     cos_t = np.cos(half_angle)
     # Exact rays at pixel corners; a pixel (col, row) spans [col-0.5, col+0.5].
