@@ -72,7 +72,7 @@ def spheres_from_views(rig: Rig, per_view: Sequence[ImageResult], *, method: Met
         return FrameSpheres(tuple(_mono(rig, name, s, diameter_mm) for s in per_view[0].spheres),
                             tuple(per_view), ())
     result = match_views(cams, [[s.centre_px for s in v.spheres] for v in per_view],
-                         [[s.blob.radius_px for s in v.spheres] for v in per_view])
+                         [[s.radius_px(cam) for s in v.spheres] for cam, v in zip(cams, per_view)])
     located = []
     for match in result.matches:
         idx = [(k, i) for k, i in enumerate(match.indices) if i is not None]

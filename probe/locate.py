@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibration.camera import Camera
-from probe.centre import CentreFit, FitFailure, Method, ellipse_centre_px, fit_centre
+from probe.centre import MIN_EDGE_POINTS, CentreFit, FitFailure, Method, ellipse_centre_px, fit_centre
 from probe.detect import Blob, Polarity, find_blobs
 from probe.edges import EdgePoints, rim_edges
 
@@ -35,6 +35,12 @@ class SphereImage:
     def centre_px(self) -> np.ndarray:
         return self.fit.centre_px
 
+    def radius_px(self, camera: Camera) -> float:
+        """Silhouette radius, px: from the cone where the method has one, else the blob's."""
+        if np.isfinite(self.fit.half_angle_rad):
+            return float(camera.focal_px * np.tan(self.fit.half_angle_rad))
+        return self.blob.radius_px
+
 
 @dataclass(frozen=True)
 class Rejected:
@@ -53,8 +59,13 @@ class ImageResult:
 
 
 def locate_blob(camera: Camera, image: np.ndarray, blob: Blob, *, method: Method = "best",
-                rng: np.random.Generator | None = None) -> SphereImage | Rejected:
-    """Edge points, un-distortion and centre fit for one blob."""
+                min_radius_px: float = 8.0, max_radius_px: float | None = None,
+                rng: np.random.Generator | None = None) -> list[SphereImage] | Rejected:
+    """Edge points, un-distortion and centre fit for one blob.
+
+    With ``best``, the rim points the first fit rejects are fitted again: two
+    spheres overlapping in the image make one blob, and the second rim is there.
+    """
     where = (float(blob.centre_px[0]), float(blob.centre_px[1]))
     edges = rim_edges(image, blob)
     if len(edges) == 0:
@@ -68,7 +79,28 @@ def locate_blob(camera: Camera, image: np.ndarray, blob: Blob, *, method: Method
     if not fit:
         assert isinstance(fit, FitFailure)
         return Rejected(where, fit.reason)
-    ellipse = fit.centre_px if method == "ellipse" else ellipse_centre_px(camera, rays)
+    found = [_sphere_image(camera, blob, edges, rays, fit, method)]
+    if method == "best":
+        rest = ~fit.inliers
+        if np.count_nonzero(rest) >= max(MIN_EDGE_POINTS, 0.2 * len(rays)):
+            second = fit_centre(camera, rays[rest], method=method, rng=rng)
+            radius = camera.focal_px * np.tan(second.half_angle_rad) if second else 0.0
+            upper = max_radius_px or np.inf
+            if (second and second.inlier_count >= 0.15 * len(rays) and min_radius_px <= radius <= upper
+                    and second.rms_residual_px < 3 * max(fit.rms_residual_px, 0.02)):
+                idx = np.flatnonzero(rest)
+                keep = np.zeros(len(rays), dtype=bool)
+                keep[idx[second.inliers]] = True
+                sub = edges.subset(keep)
+                refit = fit_centre(camera, rays[keep], method=method, rng=rng)
+                if refit:
+                    found.append(_sphere_image(camera, blob, sub, rays[keep], refit, method))
+    return found
+
+
+def _sphere_image(camera: Camera, blob: Blob, edges: EdgePoints, rays: np.ndarray, fit: CentreFit,
+                  method: Method) -> SphereImage:
+    ellipse = fit.centre_px if method == "ellipse" else ellipse_centre_px(camera, rays[fit.inliers])
     if ellipse is None:
         ellipse = np.full(2, np.nan)
     return SphereImage(blob=blob, edges=edges, rays_cam=rays, fit=fit, ellipse_centre_px=ellipse)
@@ -98,8 +130,12 @@ def locate_in_image(camera: Camera, image: np.ndarray, *, method: Method = "best
             rejected.append(Rejected((float(blob.centre_px[0]), float(blob.centre_px[1])),
                                      "cut by the image border"))
             continue
-        out = locate_blob(camera, image, blob, method=method, rng=rng)
-        (spheres if isinstance(out, SphereImage) else rejected).append(out)
+        out = locate_blob(camera, image, blob, method=method, min_radius_px=min_radius_px,
+                          max_radius_px=max_radius_px, rng=rng)
+        if isinstance(out, Rejected):
+            rejected.append(out)
+        else:
+            spheres.extend(out)
     for r in rejected:
         log.info("camera %s: blob at (%.0f, %.0f) left out: %s", camera.name, *r.centre_px, r.reason)
     return ImageResult(spheres=tuple(spheres), rejected=tuple(rejected))

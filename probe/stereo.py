@@ -129,6 +129,44 @@ def triangulate(cameras: Sequence[Camera], centres_px: Sequence[np.ndarray],
                          rms_px=float(np.sqrt(np.sum(res**2) / len(cameras))))
 
 
+def rim_residuals(rays_world: np.ndarray, origin_world_mm: np.ndarray, focal_px: float,
+                  centre_world_mm: np.ndarray, radius_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rim-ray residuals of one sphere in one view and their derivatives.
+
+    Parameters
+    ----------
+    rays_world : ndarray, shape (N, 3)
+        Unit rim rays, world frame.
+    origin_world_mm : ndarray, shape (3,)
+        The camera's optical centre.
+    focal_px : float
+        Scale from radians to pixels.
+    centre_world_mm, radius_mm
+        The sphere.
+
+    Returns
+    -------
+    residual_px : ndarray, shape (N,)
+    d_centre : ndarray, shape (N, 3)
+        d residual / d centre, px per mm.
+    d_radius : ndarray, shape (N,)
+        d residual / d radius, px per mm.
+    """
+    v = centre_world_mm - origin_world_mm
+    length = np.linalg.norm(v)
+    a = v / length
+    cosang = rays_world @ a
+    sinang = np.linalg.norm(np.cross(rays_world, a), axis=1)
+    ang = np.arctan2(sinang, cosang)
+    theta = np.arcsin(radius_mm / length)
+    cos_t = np.cos(theta)
+    s = np.maximum(sinang, 1e-12)
+    d_ang = -(rays_world - cosang[:, None] * a) / (length * s[:, None])
+    d_theta = -radius_mm / (length**2 * cos_t) * a
+    return (focal_px * (ang - theta), focal_px * (d_ang - d_theta),
+            np.full(len(rays_world), -focal_px / (length * cos_t)))
+
+
 def fit_sphere_to_rims(cameras: Sequence[Camera], rays_world: Sequence[np.ndarray], *,
                        centre_world_mm: np.ndarray, radius_mm: float, fit_radius: bool,
                        iterations: int = 30) -> RimFit:
@@ -155,23 +193,9 @@ def fit_sphere_to_rims(cameras: Sequence[Camera], rays_world: Sequence[np.ndarra
     def evaluate(c, rad):
         res, jacs = [], []
         for rays, origin, f in zip(rays_world, origins, focals):
-            v = c - origin
-            length = np.linalg.norm(v)
-            a = v / length
-            cosang = rays @ a
-            sinang = np.linalg.norm(np.cross(rays, a), axis=1)
-            ang = np.arctan2(sinang, cosang)
-            theta = np.arcsin(rad / length)
-            cos_t = np.cos(theta)
-            s = np.maximum(sinang, 1e-12)
-            d_ang = -(rays - cosang[:, None] * a) / (length * s[:, None])
-            d_theta = -rad / (length**2 * cos_t) * a
-            jac = np.empty((len(rays), n_par))
-            jac[:, :3] = f * (d_ang - d_theta)
-            if fit_radius:
-                jac[:, 3] = -f / (length * cos_t)
-            res.append(f * (ang - theta))
-            jacs.append(jac)
+            r, d_centre, d_radius = rim_residuals(rays, origin, f, c, rad)
+            res.append(r)
+            jacs.append(np.column_stack([d_centre, d_radius]) if fit_radius else d_centre)
         return res, jacs
 
     for _ in range(iterations):
