@@ -1,0 +1,711 @@
+"""The motorised serial stage: errors, the stage file and the driver interface.
+
+A stage is one linear axis driven over a serial port, by a Zaber ASCII device
+(:mod:`measure.stage.zaber`) or a GRBL 1.1 controller (:mod:`measure.stage.grbl`).
+Both drivers share :class:`Stage`, which holds what does not depend on the
+protocol: soft travel limits checked before anything is sent, a read timeout on
+every reply, waiting for the end of a motion, and a cached position that only a
+confirmed reply ever changes.
+
+Positions are millimetres along the stage axis, in the frame the device reports
+(Zaber: microsteps times ``mm_per_unit``; GRBL: the work position, which is what
+``G90`` targets).
+"""
+
+from __future__ import annotations
+
+import abc
+import contextlib
+import logging
+import math
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Iterator, Literal
+
+import serial
+
+from calibration.config import Table, read_toml
+from measure.errors import ConfigError, UserError
+
+log = logging.getLogger(__name__)
+
+Protocol = Literal["zaber", "grbl"]
+PROTOCOLS: tuple[str, ...] = ("zaber", "grbl")
+GRBL_AXES: tuple[str, ...] = ("X", "Y", "Z")
+
+# How often a waiting driver asks for status; short, as both devices answer in ms.
+POLL_S = 0.02
+# Slack on the travel limits so that a target read back from the device passes.
+_LIMIT_EPS_MM = 1e-9
+
+
+# --------------------------------------------------------------------------- errors
+
+class StageError(UserError):
+    """Anything that stops a stage command; one line that names port and cause.
+
+    A subclass of `UserError` so that every command-line tool prints it as one
+    line, whoever calls the driver.
+    """
+
+
+class StageConnectionError(StageError):
+    """The serial port cannot be opened or was lost."""
+
+
+class StageTimeout(StageError):
+    """The device did not answer (or did not finish) within the time allowed."""
+
+
+class StageProtocolError(StageError):
+    """A reply that cannot be parsed, fails its checksum or makes no sense here."""
+
+
+class StageRejected(StageError):
+    """The device understood the command and refused it (Zaber ``RJ``, GRBL ``error:N``).
+
+    Attributes
+    ----------
+    command : str
+        The command as sent, without terminator.
+    reason : str
+        The device's reason: a Zaber reason word (``BADDATA``) or a GRBL error code.
+    """
+
+    def __init__(self, message: str, *, command: str, reason: str):
+        super().__init__(message)
+        self.command = command
+        self.reason = reason
+
+
+class StageFault(StageError):
+    """The device reported a fault during or after a motion (limit, stall, alarm).
+
+    Attributes
+    ----------
+    position_mm : float or None
+        Where the device said it was when the fault was seen, if it said.
+    """
+
+    def __init__(self, message: str, *, position_mm: float | None = None):
+        super().__init__(message)
+        self.position_mm = position_mm
+
+
+class TravelLimitError(StageError):
+    """A move whose target is outside the stage file's travel limits; nothing was sent."""
+
+    def __init__(self, message: str, *, target_mm: float, min_mm: float, max_mm: float):
+        super().__init__(message)
+        self.target_mm = target_mm
+        self.min_mm = min_mm
+        self.max_mm = max_mm
+
+
+# --------------------------------------------------------------------------- stage file
+
+@dataclass(frozen=True)
+class ZaberSettings:
+    """The ``[zaber]`` table of a stage file.
+
+    Attributes
+    ----------
+    device : int
+        Device address on the daisy chain, 1-99.
+    axis : int
+        Axis number, 1-9, or 0 for a single-axis device addressed as a whole.
+    send_checksums : bool
+        Append an LRC checksum (``:XX``) to every command. Checksums on replies
+        are verified whenever present, whatever this says.
+    message_ids : bool
+        Number every command (0-99) and match replies by their id.
+    """
+
+    device: int = 1
+    axis: int = 1
+    send_checksums: bool = False
+    message_ids: bool = False
+
+    def __post_init__(self):
+        if not 1 <= self.device <= 99:
+            raise ValueError(f"Zaber device address must be 1-99, got {self.device}")
+        if not 0 <= self.axis <= 9:
+            raise ValueError(f"Zaber axis must be 0-9, got {self.axis}")
+
+
+@dataclass(frozen=True)
+class GrblSettings:
+    """The ``[grbl]`` table of a stage file.
+
+    Attributes
+    ----------
+    axis : {"X", "Y", "Z"}
+        The GRBL axis that moves the stage.
+    feed_mm_per_min : float
+        Feed rate of every move, mm/min.
+    open_delay_s : float
+        Wait this long after opening the port before talking: an Arduino
+        resets when its port opens and loses what it is sent meanwhile (about
+        2 s for an Uno; 0 for a controller that does not reset).
+    """
+
+    axis: Literal["X", "Y", "Z"] = "X"
+    feed_mm_per_min: float = 600.0
+    open_delay_s: float = 0.0
+
+    def __post_init__(self):
+        if self.axis not in GRBL_AXES:
+            raise ValueError(f"GRBL axis must be one of {GRBL_AXES}, got {self.axis!r}")
+        if not (math.isfinite(self.feed_mm_per_min) and self.feed_mm_per_min > 0):
+            raise ValueError(f"feed must be a positive number of mm/min, got {self.feed_mm_per_min}")
+        if not (math.isfinite(self.open_delay_s) and self.open_delay_s >= 0):
+            raise ValueError(f"open delay must be >= 0 s, got {self.open_delay_s}")
+
+
+@dataclass(frozen=True)
+class EmulatorSettings:
+    """The ``[emulator]`` table of a stage file.
+
+    Attributes
+    ----------
+    speed_mm_per_s : float
+        Speed of the emulated stage (GRBL: the cap on the programmed feed).
+    """
+
+    speed_mm_per_s: float = 10.0
+
+    def __post_init__(self):
+        if not (math.isfinite(self.speed_mm_per_s) and self.speed_mm_per_s > 0):
+            raise ValueError(f"emulator speed must be positive, got {self.speed_mm_per_s}")
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """A stage file: how to reach the stage and where it may go.
+
+    Attributes
+    ----------
+    protocol : {"zaber", "grbl"}
+        Which driver talks to the stage.
+    mm_per_unit : float
+        Millimetres per device unit: per microstep for Zaber, 1.0 for GRBL in mm mode.
+    travel_min_mm, travel_max_mm : float
+        Soft travel limits; a move outside them is refused before anything is sent.
+    port : str or None
+        Serial device, e.g. ``/dev/ttyUSB0``; a caller may give another.
+    baud : int
+        Baud rate.
+    timeout_s : float
+        Longest wait for any one reply.
+    motion_timeout_s : float
+        Longest wait for a home or move to finish.
+    zaber, grbl, emulator
+        The protocol and emulator tables (defaults when absent).
+    source : str
+        Where the config came from, for messages.
+    """
+
+    protocol: Protocol
+    mm_per_unit: float
+    travel_min_mm: float
+    travel_max_mm: float
+    port: str | None = None
+    baud: int = 115200
+    timeout_s: float = 1.0
+    motion_timeout_s: float = 60.0
+    zaber: ZaberSettings = field(default_factory=ZaberSettings)
+    grbl: GrblSettings = field(default_factory=GrblSettings)
+    emulator: EmulatorSettings = field(default_factory=EmulatorSettings)
+    source: str = "<stage config>"
+
+    def __post_init__(self):
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
+        for name in ("mm_per_unit", "timeout_s", "motion_timeout_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive, got {value}")
+        if not (math.isfinite(self.travel_min_mm) and math.isfinite(self.travel_max_mm)
+                and self.travel_min_mm < self.travel_max_mm):
+            raise ValueError(f"travel limits must be finite with min < max, got "
+                             f"[{self.travel_min_mm}, {self.travel_max_mm}]")
+        if self.baud <= 0:
+            raise ValueError(f"baud must be positive, got {self.baud}")
+
+
+def _pop_bools(table: Table, names: dict[str, bool]) -> tuple[Table, dict[str, bool]]:
+    # Table has no boolean reader: take the booleans out here, leave the rest to Table.
+    data = dict(table.data)
+    out = {}
+    for name, default in names.items():
+        value = data.pop(name, default)
+        if not isinstance(value, bool):
+            raise ConfigError(f"{table.where}: key '{name}': expected true or false, got {value!r}")
+        out[name] = value
+    return Table(data, table.where), out
+
+
+def load_stage_config(path: str | Path) -> StageConfig:
+    """Read a stage file (TOML) into a `StageConfig`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The stage file; see ``docs/stage.md`` for its keys.
+
+    Returns
+    -------
+    StageConfig
+
+    Raises
+    ------
+    ConfigError
+        A missing file, bad TOML, a missing, unknown or ill-typed key; the
+        message names the file and the key.
+    """
+    path = Path(path)
+    top = Table(read_toml(path), str(path))
+    protocol = top.str("protocol", choices=PROTOCOLS)
+    port = top.str("port") if top.has("port") else None
+    baud = top.integer("baud", 115200, positive=True)
+    timeout_s = top.number("timeout_s", 1.0, positive=True)
+    motion_timeout_s = top.number("motion_timeout_s", 60.0, positive=True)
+    mm_per_unit = top.number("mm_per_unit", positive=True)
+
+    travel = top.table("travel")
+    min_mm = travel.number("min_mm")
+    max_mm = travel.number("max_mm")
+    if max_mm <= min_mm:
+        raise travel.error("max_mm", f"must be greater than min_mm ({min_mm:g}), got {max_mm:g}")
+    travel.finish()
+
+    zt, zflags = _pop_bools(top.table("zaber", {}), {"send_checksums": False, "message_ids": False})
+    device = zt.integer("device", 1, positive=True)
+    if device > 99:
+        raise zt.error("device", f"must be 1-99, got {device}")
+    axis = zt.integer("axis", 1)
+    if not 0 <= axis <= 9:
+        raise zt.error("axis", f"must be 0-9, got {axis}")
+    zt.finish()
+    zaber = ZaberSettings(device=device, axis=axis, **zflags)
+
+    gt = top.table("grbl", {})
+    grbl = GrblSettings(axis=gt.str("axis", "X", choices=GRBL_AXES),  # type: ignore[arg-type]
+                        feed_mm_per_min=gt.number("feed_mm_per_min", 600.0, positive=True),
+                        open_delay_s=gt.number("open_delay_s", 0.0, minimum=0.0))
+    gt.finish()
+
+    et = top.table("emulator", {})
+    emulator = EmulatorSettings(speed_mm_per_s=et.number("speed_mm_per_s", 10.0, positive=True))
+    et.finish()
+    top.finish()
+    return StageConfig(protocol=protocol, mm_per_unit=mm_per_unit,  # type: ignore[arg-type]
+                       travel_min_mm=min_mm, travel_max_mm=max_mm, port=port, baud=baud,
+                       timeout_s=timeout_s, motion_timeout_s=motion_timeout_s,
+                       zaber=zaber, grbl=grbl, emulator=emulator, source=str(path))
+
+
+# --------------------------------------------------------------------------- driver interface
+
+@dataclass(frozen=True)
+class StageStatus:
+    """One status reply.
+
+    Attributes
+    ----------
+    busy : bool
+        The stage is moving (or homing, or decelerating).
+    position_mm : float
+        Position along the stage axis, mm.
+    state : str
+        The device's own word: ``IDLE``/``BUSY`` (Zaber), ``Idle``, ``Run``, ``Hold:0``... (GRBL).
+    warning : str
+        Zaber warning flag (``--`` for none); empty for GRBL.
+    fault : str or None
+        Why the stage cannot carry on (limit, stall, alarm, hold), or None.
+    """
+
+    busy: bool
+    position_mm: float
+    state: str
+    warning: str = ""
+    fault: str | None = None
+
+
+def _finite_mm(value: float, what: str) -> float:
+    try:
+        mm = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{what} must be a number of mm, got {value!r}") from None
+    if not math.isfinite(mm):
+        raise ValueError(f"{what} must be finite, got {value!r}")
+    return mm
+
+
+def _os_reason(exc: BaseException) -> str:
+    number = getattr(exc, "errno", None)
+    if isinstance(number, int):
+        return os.strerror(number)
+    return str(exc) or type(exc).__name__
+
+
+class Stage(abc.ABC):
+    """One motorised axis on a serial port; use `open_stage` to get the right driver.
+
+    The port is opened on construction and closed by `close` (or on leaving a
+    ``with`` block). Every read has a deadline of ``config.timeout_s``; every
+    motion of ``config.motion_timeout_s``. Nothing changes the cached position
+    but a reply that confirms it: a failed command leaves it as it was.
+
+    Methods are safe to call from one thread at a time, except `stop`, which
+    may be called from another thread while `wait_until_idle` runs.
+
+    Parameters
+    ----------
+    config : StageConfig
+        The stage file.
+    port : str, optional
+        Serial device; default ``config.port``.
+
+    Raises
+    ------
+    ConfigError
+        No port given at all.
+    StageConnectionError
+        The port cannot be opened.
+    """
+
+    protocol: ClassVar[str]
+
+    def __init__(self, config: StageConfig, *, port: str | None = None):
+        self.config = config
+        self.port = port if port is not None else config.port
+        if not self.port:
+            raise ConfigError(f"{config.source}: no serial port: set key 'port' or give one")
+        self._lock = threading.RLock()
+        self._stop_requested = threading.Event()
+        self._rx = bytearray()
+        self._position_mm: float | None = None
+        # True when the cache was confirmed with the stage at rest; relative moves need that.
+        self._fresh = False
+        self._target_mm: float | None = None
+        try:
+            self._serial = serial.Serial(self.port, config.baud, timeout=POLL_S,
+                                         write_timeout=config.timeout_s)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise StageConnectionError(f"cannot open stage port {self.port}: {_os_reason(exc)}") from None
+        log.info("opened %s stage on %s at %d baud", self.protocol, self.port, config.baud)
+
+    # ---------------------------------------------------------------- public
+    @property
+    def cached_position_mm(self) -> float | None:
+        """The last confirmed position, mm, or None before the first; asks nothing."""
+        return self._position_mm
+
+    @property
+    def closed(self) -> bool:
+        return not self._serial.is_open
+
+    def home(self, *, wait: bool = True) -> None:
+        """Run the homing cycle; with ``wait``, return when it has finished.
+
+        Raises
+        ------
+        StageTimeout, StageRejected, StageFault, StageProtocolError
+        """
+        with self._operation():
+            self._prepare_motion()
+            self._begin(None)
+            self._start_home()
+        if wait:
+            self.wait_until_idle()
+
+    def move_absolute(self, mm: float, *, wait: bool = True) -> None:
+        """Move to ``mm``; with ``wait``, return when the stage is there.
+
+        Raises
+        ------
+        TravelLimitError
+            ``mm`` is outside the travel limits; nothing was sent.
+        StageTimeout, StageRejected, StageFault, StageProtocolError
+        """
+        target = _finite_mm(mm, "target")
+        self._check_travel(target, f"target {target:.4f} mm")
+        with self._operation():
+            self._prepare_motion()
+            self._begin(self._quantize(target))
+            self._start_move_absolute(target)
+        if wait:
+            self.wait_until_idle()
+
+    def move_relative(self, mm: float, *, wait: bool = True) -> None:
+        """Move by ``mm`` from where the stage is; with ``wait``, return when done.
+
+        The start is the cached position when it was confirmed at rest;
+        otherwise the driver asks the device first (a query, not a move).
+
+        Raises
+        ------
+        TravelLimitError
+            The target is outside the travel limits; no move was sent.
+        StageError
+            The stage is still moving.
+        StageTimeout, StageRejected, StageFault, StageProtocolError
+        """
+        delta = _finite_mm(mm, "step")
+        with self._operation():
+            if self._fresh and self._position_mm is not None:
+                start = self._position_mm
+            else:
+                status = self._query()
+                self._remember(status)
+                if status.busy:
+                    raise StageError(f"{self.port}: the stage is moving; wait for it before a relative move")
+                start = status.position_mm
+            target = start + self._quantize(delta)
+            self._check_travel(target, f"target {start:.4f} {delta:+.4f} = {target:.4f} mm")
+            self._prepare_motion()
+            self._begin(target)
+            self._start_move_relative(delta)
+        if wait:
+            self.wait_until_idle()
+
+    def position_mm(self) -> float:
+        """Ask the device where the stage is, mm (also while it moves)."""
+        with self._operation():
+            status = self._query()
+            self._remember(status)
+            return status.position_mm
+
+    def status(self) -> StageStatus:
+        """Ask the device for its state and position."""
+        with self._operation():
+            status = self._query()
+            self._remember(status)
+            return status
+
+    def wait_until_idle(self, *, timeout_s: float | None = None) -> float:
+        """Wait for the stage to come to rest and return its position, mm.
+
+        Parameters
+        ----------
+        timeout_s : float, optional
+            Longest wait; default ``config.motion_timeout_s``.
+
+        Returns
+        -------
+        float
+            The confirmed position; also the new cached position.
+
+        Raises
+        ------
+        StageTimeout
+            Still moving at the deadline, or a reply did not come.
+        StageFault
+            The device reported a fault (limit, stall, alarm) or stopped short
+            of the target; the cached position is left as it was.
+        """
+        limit_s = self.config.motion_timeout_s if timeout_s is None else float(timeout_s)
+        with self._operation():
+            deadline = time.monotonic() + limit_s
+            while True:
+                if self._stop_requested.is_set():
+                    self._stop_requested.clear()
+                    return self._stop_locked()
+                status = self._query()
+                if status.fault:
+                    raise StageFault(f"{self.port}: {status.fault} (at {status.position_mm:.4f} mm)",
+                                     position_mm=status.position_mm)
+                if not status.busy:
+                    break
+                if time.monotonic() > deadline:
+                    raise StageTimeout(f"{self.port}: stage still moving after {limit_s:g} s "
+                                       f"(at {status.position_mm:.4f} mm)")
+                time.sleep(POLL_S)
+            tolerance = self._reach_tolerance_mm()
+            target = self._target_mm
+            if (target is not None and tolerance is not None
+                    and abs(status.position_mm - target) > tolerance):
+                raise StageFault(f"{self.port}: stage stopped at {status.position_mm:.4f} mm, "
+                                 f"short of the target {target:.4f} mm", position_mm=status.position_mm)
+            self._target_mm = None
+            self._confirm(status.position_mm)
+            return status.position_mm
+
+    def stop(self) -> float:
+        """Stop any motion, wait for the stage to rest and return its position, mm.
+
+        May be called from another thread while `wait_until_idle` runs: that
+        wait then stops the stage and returns the position.
+        """
+        self._stop_requested.set()
+        with self._operation():
+            if not self._stop_requested.is_set():
+                # A waiting thread has stopped the stage; report where it came to rest.
+                status = self._query()
+                self._remember(status)
+                return status.position_mm
+            self._stop_requested.clear()
+            return self._stop_locked()
+
+    def close(self) -> None:
+        """Close the port; safe to call twice."""
+        if self._serial.is_open:
+            self._serial.close()
+            log.info("closed %s", self.port)
+
+    def __enter__(self) -> "Stage":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(port={self.port!r}, cached_position_mm={self._position_mm!r})"
+
+    # ---------------------------------------------------------------- for drivers
+    @abc.abstractmethod
+    def _query(self) -> StageStatus:
+        """One status query."""
+
+    @abc.abstractmethod
+    def _start_home(self) -> None:
+        """Send the homing command (and, where the protocol blocks, wait for it)."""
+
+    @abc.abstractmethod
+    def _start_move_absolute(self, mm: float) -> None:
+        """Send an absolute move; the target was checked."""
+
+    @abc.abstractmethod
+    def _start_move_relative(self, mm: float) -> None:
+        """Send a relative move; the target was checked."""
+
+    @abc.abstractmethod
+    def _halt(self) -> None:
+        """Make the stage stop; it may still decelerate afterwards."""
+
+    def _prepare_motion(self) -> None:
+        """Anything to do before a motion command (clear stale warnings...)."""
+
+    def _quantize(self, mm: float) -> float:
+        """The distance the device will actually move for ``mm``."""
+        return mm
+
+    def _reach_tolerance_mm(self) -> float | None:
+        """How far from the target a finished move may end; None: do not check."""
+        return None
+
+    def _timeout_hint(self) -> str:
+        return ""
+
+    def _stop_locked(self) -> float:
+        self._fresh = False
+        self._halt()
+        deadline = time.monotonic() + self.config.motion_timeout_s
+        while True:
+            status = self._query()
+            if status.fault:
+                raise StageFault(f"{self.port}: {status.fault} after stop (at {status.position_mm:.4f} mm)",
+                                 position_mm=status.position_mm)
+            if not status.busy:
+                break
+            if time.monotonic() > deadline:
+                raise StageTimeout(f"{self.port}: stage still moving {self.config.motion_timeout_s:g} s "
+                                   f"after stop")
+            time.sleep(POLL_S)
+        self._target_mm = None
+        self._confirm(status.position_mm)
+        log.info("stopped at %.4f mm", status.position_mm)
+        return status.position_mm
+
+    @contextlib.contextmanager
+    def _operation(self) -> Iterator[None]:
+        if not self._serial.is_open:
+            raise StageConnectionError(f"{self.port}: the stage port is closed")
+        with self._lock:
+            try:
+                yield
+            except StageError:
+                # The device may be anywhere now: re-ask before any relative move.
+                self._fresh = False
+                raise
+
+    def _begin(self, target_mm: float | None) -> None:
+        self._fresh = False
+        self._target_mm = target_mm
+
+    def _confirm(self, mm: float) -> None:
+        self._position_mm = mm
+        self._fresh = True
+
+    def _remember(self, status: StageStatus) -> None:
+        self._position_mm = status.position_mm
+        self._fresh = not status.busy and self._target_mm is None
+
+    def _check_travel(self, target_mm: float, what: str) -> None:
+        lo, hi = self.config.travel_min_mm, self.config.travel_max_mm
+        if not lo - _LIMIT_EPS_MM <= target_mm <= hi + _LIMIT_EPS_MM:
+            raise TravelLimitError(f"{what} is outside the travel limits [{lo:g}, {hi:g}] mm of "
+                                   f"{self.config.source}; nothing was sent",
+                                   target_mm=target_mm, min_mm=lo, max_mm=hi)
+
+    # ---------------------------------------------------------------- serial I/O
+    def _write(self, data: bytes) -> None:
+        log.debug("%s <- %r", self.port, data)
+        try:
+            self._serial.write(data)
+        except serial.SerialTimeoutException:
+            raise StageTimeout(f"{self.port}: could not send within {self.config.timeout_s:g} s") from None
+        except (serial.SerialException, OSError) as exc:
+            raise StageConnectionError(f"{self.port}: lost the stage port: {_os_reason(exc)}") from None
+
+    def _read_some(self) -> None:
+        try:
+            chunk = self._serial.read(max(1, self._serial.in_waiting))
+        except (serial.SerialException, OSError) as exc:
+            raise StageConnectionError(f"{self.port}: lost the stage port: {_os_reason(exc)}") from None
+        if chunk:
+            self._rx += chunk
+
+    def _take_line(self) -> bytes | None:
+        end = self._rx.find(b"\n")
+        if end < 0:
+            return None
+        raw = bytes(self._rx[:end + 1])
+        del self._rx[:end + 1]
+        log.debug("%s -> %r", self.port, raw)
+        return raw.rstrip(b"\r\n")
+
+    def _readline(self, deadline: float, what: str) -> bytes:
+        """One line (terminator stripped) before ``deadline`` (monotonic s)."""
+        while True:
+            line = self._take_line()
+            if line is not None:
+                return line
+            if time.monotonic() >= deadline:
+                raise StageTimeout(f"{self.port}: no reply from the {self.protocol} stage within "
+                                   f"{self.config.timeout_s:g} s to {what}{self._timeout_hint()}")
+            self._read_some()
+
+    def _pending_lines(self) -> list[bytes]:
+        """Complete lines that arrived unasked (stale replies, alerts, push messages)."""
+        try:
+            waiting = self._serial.in_waiting
+        except (serial.SerialException, OSError) as exc:
+            raise StageConnectionError(f"{self.port}: lost the stage port: {_os_reason(exc)}") from None
+        if waiting:
+            self._read_some()
+        lines = []
+        while (line := self._take_line()) is not None:
+            lines.append(line)
+        return lines
+
+    def _decode(self, raw: bytes, what: str) -> str:
+        try:
+            return raw.decode("ascii")
+        except UnicodeDecodeError:
+            raise StageProtocolError(f"{self.port}: garbled reply {raw!r} to {what} "
+                                     f"(wrong baud rate or line noise?)") from None

@@ -1,0 +1,182 @@
+"""`spherecmm stage` end to end, and the stage file loader."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from measure.cli import main
+from measure.errors import ConfigError
+from measure.stage import GrblEmulator, ZaberEmulator, load_stage_config, open_stage
+
+REPO = Path(__file__).resolve().parents[1]
+
+ZABER = """
+protocol = "zaber"
+timeout_s = 0.3
+motion_timeout_s = 3.0
+mm_per_unit = 0.001
+[travel]
+min_mm = 0.0
+max_mm = 20.0
+[emulator]
+speed_mm_per_s = 40.0
+"""
+GRBL = ZABER.replace('"zaber"', '"grbl"').replace("0.001", "1.0")
+
+
+def write(tmp_path: Path, text: str, name: str = "stage.toml") -> str:
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(["stage", *argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_one_line_error(code: int, err: str, *fragments: str) -> None:
+    assert code != 0
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("spherecmm: error: ")
+    assert "Traceback" not in err
+    for fragment in fragments:
+        assert fragment in lines[0]
+
+
+# ------------------------------------------------------------------ stage file
+
+def test_the_example_stage_files_load():
+    zaber = load_stage_config(REPO / "configs" / "stage.toml")
+    assert zaber.protocol == "zaber" and zaber.zaber.device == 1 and zaber.mm_per_unit == 0.000047625
+    assert (zaber.travel_min_mm, zaber.travel_max_mm) == (0.0, 50.0)
+    grbl = load_stage_config(REPO / "configs" / "stage-grbl.toml")
+    assert grbl.protocol == "grbl" and grbl.grbl.axis == "X" and grbl.grbl.feed_mm_per_min == 600.0
+    assert grbl.mm_per_unit == 1.0
+
+
+@pytest.mark.parametrize("change, message", [
+    (("speed_mm_per_s = 40.0", "speed_mm_per_s = 40.0\nspped = 1"), "[emulator]: unknown key 'spped'"),
+    (('protocol = "zaber"', 'protocol = "zaber"\nbaudrate = 9600'), "unknown key 'baudrate'"),
+    (('protocol = "zaber"', 'protocol = "canopen"'), "key 'protocol': 'canopen' is not one of zaber, grbl"),
+    (("timeout_s = 0.3", 'timeout_s = "fast"'), "key 'timeout_s': expected a number"),
+    (("timeout_s = 0.3", "timeout_s = -1"), "key 'timeout_s': must be positive"),
+    (("max_mm = 20.0", "max_mm = -1.0"), "[travel]: key 'max_mm': must be greater than min_mm"),
+    (("mm_per_unit = 0.001\n", ""), "missing key 'mm_per_unit'"),
+    (("[travel]\nmin_mm = 0.0\nmax_mm = 20.0\n", ""), "missing key 'travel'"),
+    (("[emulator]", "[zaber]\nsend_checksums = 1\n[emulator]"), "[zaber]: key 'send_checksums': expected true or false"),
+    (("[emulator]", "[zaber]\ndevice = 100\n[emulator]"), "[zaber]: key 'device': must be 1-99"),
+    (("[emulator]", '[grbl]\naxis = "Q"\n[emulator]'), "[grbl]: key 'axis': 'Q' is not one of X, Y, Z"),
+])
+def test_a_bad_stage_file_names_file_and_key(tmp_path, change, message):
+    old, new = change
+    assert old in ZABER
+    path = write(tmp_path, ZABER.replace(old, new))
+    with pytest.raises(ConfigError) as caught:
+        load_stage_config(path)
+    assert str(caught.value).startswith(path)
+    assert message in str(caught.value)
+
+
+# ------------------------------------------------------------------ CLI against an in-process emulator
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("protocol", ["zaber", "grbl"])
+def test_actions_print_the_confirmed_position_as_json(tmp_path, capsys, protocol):
+    path = write(tmp_path, ZABER if protocol == "zaber" else GRBL)
+    config = load_stage_config(path)
+    cls = ZaberEmulator if protocol == "zaber" else GrblEmulator
+    with cls(config, start_mm=3.0) as emulator:
+        port = emulator.device_path
+        assert run_cli(capsys, "--config", path, "--port", port, "position", "--json") == \
+            (0, '{"position_mm": 3.0}\n', "")
+        assert run_cli(capsys, "--config", path, "--port", port, "move", "12.5", "--json") == \
+            (0, '{"position_mm": 12.5}\n', "")
+        assert emulator.position_mm() == pytest.approx(12.5)
+        assert run_cli(capsys, "--config", path, "--port", port, "move-by", "-2.5", "--json") == \
+            (0, '{"position_mm": 10.0}\n', "")
+        # Options also go after the action, and without --json the line is for people.
+        assert run_cli(capsys, "home", "--config", path, "--port", port) == \
+            (0, "position 0.0000 mm\n", "")
+        assert json.loads(run_cli(capsys, "--port", port, "position", "--config", path, "--json")[1]) == \
+            {"position_mm": 0.0}
+
+
+@pytest.mark.timeout(30)
+def test_a_move_outside_the_limits_is_one_line_and_sends_nothing(tmp_path, capsys):
+    path = write(tmp_path, ZABER)
+    with ZaberEmulator(load_stage_config(path)) as emulator:
+        code, out, err = run_cli(capsys, "--config", path, "--port", emulator.device_path, "move", "25")
+        assert out == ""
+        assert_one_line_error(code, err, "outside the travel limits [0, 20] mm", "nothing was sent")
+        code, out, err = run_cli(capsys, "--config", path, "--port", emulator.device_path, "move", "nan")
+        assert_one_line_error(code, err, "finite")
+        time.sleep(0.05)
+        assert emulator.received() == []
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("protocol", ["zaber", "grbl"])
+def test_a_silent_device_is_one_line_within_the_timeout(tmp_path, capsys, protocol):
+    path = write(tmp_path, ZABER if protocol == "zaber" else GRBL)
+    cls = ZaberEmulator if protocol == "zaber" else GrblEmulator
+    with cls(load_stage_config(path), fault="no-reply") as emulator:
+        start = time.monotonic()
+        code, out, err = run_cli(capsys, "--config", path, "--port", emulator.device_path, "position", "--json")
+        assert time.monotonic() - start < 1.5
+        assert out == ""
+        assert_one_line_error(code, err, "no reply", "within 0.3 s")
+
+
+def test_bad_input_is_one_line(tmp_path, capsys):
+    good = write(tmp_path, ZABER)
+    unknown = write(tmp_path, ZABER + "colour = 'red'\n", "unknown.toml")
+    cases = [
+        (["--config", str(tmp_path / "missing.toml"), "position"], ["missing.toml: no such file"]),
+        (["--config", unknown, "position"], ["unknown.toml", "unknown key 'colour'"]),
+        (["--config", good, "--port", str(tmp_path / "ttyNOPE"), "home"], ["cannot open stage port", "ttyNOPE"]),
+        (["--config", good, "position"], ["no serial port"]),
+        (["position"], ["no stage file"]),
+    ]
+    for argv, fragments in cases:
+        code, out, err = run_cli(capsys, *argv)
+        assert out == ""
+        assert_one_line_error(code, err, *fragments)
+
+
+# ------------------------------------------------------------------ `spherecmm stage emulate` as a process
+
+@pytest.mark.timeout(60)
+def test_emulate_prints_a_device_path_and_serves_until_killed(tmp_path, capsys):
+    # A Zaber stage file served as GRBL (--protocol); 1 mm per unit suits both.
+    zaber = write(tmp_path, ZABER.replace("0.001", "1.0"))
+    grbl = write(tmp_path, GRBL, "grbl.toml")
+    process = subprocess.Popen(
+        [sys.executable, "-m", "measure.cli", "stage", "emulate", "--config", zaber, "--protocol", "grbl"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ready, _, _ = select.select([process.stdout], [], [], 30)
+        assert ready, "emulate printed nothing"
+        device = process.stdout.readline().strip()
+        assert device.startswith("/dev/") and os.path.exists(device)
+        with open_stage(load_stage_config(grbl), port=device) as stage:
+            stage.move_absolute(5.0)
+            assert stage.position_mm() == 5.0
+        code, out, err = run_cli(capsys, "--config", grbl, "--port", device, "move-by", "1.5", "--json")
+        assert (code, out, err) == (0, '{"position_mm": 6.5}\n', "")
+    finally:
+        process.send_signal(signal.SIGTERM)
+        stdout, stderr = process.communicate(timeout=10)
+    assert process.returncode == 0, stderr
+    assert stdout == "" and "Traceback" not in stderr
