@@ -12,6 +12,7 @@ from measure.errors import UserError
 # Modules that each add one top-level sub-command through ``register(subparsers)``.
 COMMAND_MODULES = (
     "measure.cmd_locate",
+    "measure.cmd_track",
     "measure.cmd_paper",
     "measure.cmd_stage",
 )

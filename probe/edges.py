@@ -114,55 +114,79 @@ def rim_edges(image: np.ndarray, blob: Blob, *, max_blur_sigma_px: float = 1.5,
     pick_v = strong & vertical & nms_v
     pick_h = strong & ~vertical & nms_h
 
-    points, normals, steps, curvs = [], [], [], []
+    # Window sums and levels of every edge pixel, both orientations, in one set.
+    parts = []
     for pick, transpose in ((pick_v, False), (pick_h, True)):
         img = roi.T if transpose else roi
         rows, cols = np.nonzero(pick.T if transpose else pick)
-        if rows.size == 0:
-            continue
-        out = _pae(img, rows, cols, m)
-        if out is None:
-            continue
-        y_edge, x_edge, slope, curv, level_a, level_b, keep = out
-        # Tangent (1, slope) in (x, y) of this orientation; the normal points from A toward B.
-        nx, ny = -slope, np.ones_like(slope)
-        norm = np.hypot(nx, ny)
-        nx, ny = nx / norm, ny / norm
-        # In this frame A is at smaller y; the outside is A's side when A is the outside level.
-        inside_is_a = (np.abs(level_a - blob.inside_level) < np.abs(level_b - blob.inside_level))
-        sign = np.where(inside_is_a, 1.0, -1.0)
-        nx, ny = nx * sign, ny * sign
-        if transpose:
-            x_edge, y_edge, nx, ny = y_edge, x_edge, ny, nx
-        step = np.abs(level_a - level_b)
-        keep &= step >= min_contrast_fraction * contrast
-        points.append(np.column_stack([x_edge + e0, y_edge + f0])[keep])
-        normals.append(np.column_stack([nx, ny])[keep])
-        steps.append(step[keep])
-        curvs.append(curv[keep])
-    if not points:
+        if rows.size:
+            sums, level_a, level_b = _window_sums(img, rows, cols, m)
+            parts.append((rows, cols, sums, level_a, level_b, np.full(rows.size, transpose)))
+    if not parts:
         empty = np.zeros((0, 2))
         return EdgePoints(empty, empty, np.zeros(0), np.zeros(0))
-    return EdgePoints(np.concatenate(points), np.concatenate(normals), np.concatenate(steps),
-                      np.concatenate(curvs))
+    rows, cols, sums, level_a, level_b, transposed = (np.concatenate(x) for x in zip(*parts))
+    inside_is_a = np.abs(level_a - blob.inside_level) < np.abs(level_b - blob.inside_level)
+    inside = np.where(inside_is_a, level_a, level_b)
+    outside = np.where(inside_is_a, level_b, level_a)
+    # Levels vary slowly along the rim (shading, background); averaging neighbours along
+    # the rim cuts their noise, which otherwise dominates the edge's.
+    x_px = np.where(transposed, rows, cols) + e0
+    y_px = np.where(transposed, cols, rows) + f0
+    order = np.argsort(np.arctan2(y_px - blob.centre_px[1], x_px - blob.centre_px[0]))
+    inside[order] = _smooth_along(inside[order])
+    outside[order] = _smooth_along(outside[order])
+    level_a = np.where(inside_is_a, inside, outside)
+    level_b = np.where(inside_is_a, outside, inside)
+    y_edge, x_edge, slope, curv, keep = _pae(sums, rows, cols, level_a, level_b, m)
+    # Tangent (1, slope) in (x, y) of this orientation; the normal points from A toward B,
+    # which is outward when A is the inside.
+    norm = np.hypot(slope, 1.0)
+    sign = np.where(inside_is_a, 1.0, -1.0)
+    nx, ny = -slope / norm * sign, sign / norm
+    x_edge, y_edge = np.where(transposed, y_edge, x_edge), np.where(transposed, x_edge, y_edge)
+    nx, ny = np.where(transposed, ny, nx), np.where(transposed, nx, ny)
+    step = np.abs(level_a - level_b)
+    keep &= step >= min_contrast_fraction * contrast
+    return EdgePoints(np.column_stack([x_edge + e0, y_edge + f0])[keep], np.column_stack([nx, ny])[keep],
+                      step[keep], curv[keep])
 
 
-def _pae(img: np.ndarray, rows: np.ndarray, cols: np.ndarray, m: int):
-    """Partial-area-effect edge along the rows axis at (rows, cols); see the module docstring."""
+def _smooth_along(values: np.ndarray, half: int = 15) -> np.ndarray:
+    """Running median along a closed rim; a point far from its neighbours keeps its own value."""
+    n = values.size
+    if n < 2 * half + 1:
+        return values
+    padded = np.concatenate([values[-half:], values, values[:half]])
+    window = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1)
+    med = np.median(window, axis=1)
+    resid = values - med
+    sigma = 1.4826 * np.median(np.abs(resid)) + 1e-9
+    return np.where(np.abs(resid) < 4 * sigma, med, values)
+
+
+def _window_sums(img: np.ndarray, rows: np.ndarray, cols: np.ndarray, m: int):
+    """Column sums (N, 3) over ``2m + 1`` rows at columns -1, 0, +1, and the levels at both ends."""
     offsets = np.arange(-m, m + 1)
     rr = rows[:, None] + offsets[None, :]
-    sums = [img[rr, (cols + dc)[:, None]].sum(axis=1) for dc in (-1, 0, 1)]
+    sums = np.stack([img[rr, (cols + dc)[:, None]].sum(axis=1) for dc in (-1, 0, 1)], axis=1)
     # Levels from the two end rows over five columns: ten pixels each side.
     cc = cols[:, None] + np.arange(-2, 3)[None, :]
     level_a = 0.5 * (img[(rows - m)[:, None], cc].mean(axis=1) + img[(rows - m + 1)[:, None], cc].mean(axis=1))
     level_b = 0.5 * (img[(rows + m)[:, None], cc].mean(axis=1) + img[(rows + m - 1)[:, None], cc].mean(axis=1))
+    return sums, level_a, level_b
+
+
+def _pae(sums: np.ndarray, rows: np.ndarray, cols: np.ndarray, level_a: np.ndarray, level_b: np.ndarray,
+         m: int):
+    """Partial-area-effect edge along the rows axis at (rows, cols); see the module docstring."""
     diff = level_a - level_b
     ok = np.abs(diff) > 1e-9
     diff = np.where(ok, diff, 1.0)
-    h = [(s - (level_a + level_b) * (m + 0.5)) / diff for s in sums]
+    h = (sums.T - (level_a + level_b) * (m + 0.5)) / diff
     c = 0.5 * (h[0] + h[2] - 2 * h[1])
     b = 0.5 * (h[2] - h[0])
     a = h[1] - c / 12.0
     curvature = 2 * c / (1 + b * b) ** 1.5
     keep = ok & (np.abs(a) <= 1.0) & (np.abs(b) <= 1.2) & (np.abs(curvature) < 0.5)
-    return rows + a, cols.astype(np.float64), b, curvature, level_a, level_b, keep
+    return rows + a, cols.astype(np.float64), b, curvature, keep

@@ -1,0 +1,131 @@
+"""The built-in simulated rig: the probe in known poses, rendered as the rig's cameras see it.
+
+Poses face the cameras (the probe frame's -z toward the rig, spheres on top),
+tilted at random up to a set angle; pivot sweeps keep the tip on a fixed point.
+Sequences are written as a recorded sequence is read (one folder per camera)
+with the true poses beside them, so every command that reads recordings can
+be run and checked against ground truth.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from calibration.probe_file import ProbeGeometry
+from calibration.rig import Rig
+from probe.render import Occluder, RenderSettings, Sphere, render_rig
+
+
+def rotation_from_vector(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a rotation vector (3,), rad (Rodrigues)."""
+    w = np.asarray(w, dtype=np.float64)
+    angle = np.linalg.norm(w)
+    if angle < 1e-15:
+        return np.eye(3)
+    k = w / angle
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+
+
+def facing_pose(position_world_mm: np.ndarray, tilt_rad: float, tilt_azimuth_rad: float,
+                spin_rad: float) -> np.ndarray:
+    """``world_from_probe`` with the probe's +z toward the cameras (world -z), tilted and spun."""
+    face = rotation_from_vector(np.array([np.pi, 0, 0]))
+    axis = np.array([np.cos(tilt_azimuth_rad), np.sin(tilt_azimuth_rad), 0.0])
+    rot = rotation_from_vector(axis * tilt_rad) @ face @ rotation_from_vector(np.array([0, 0, spin_rad]))
+    out = np.eye(4)
+    out[:3, :3] = rot
+    out[:3, 3] = position_world_mm
+    return out
+
+
+def random_poses(n: int, rig: Rig, probe: ProbeGeometry, *, rng: np.random.Generator,
+                 distance_mm: tuple[float, float] = (300, 600), max_tilt_deg: float = 40.0,
+                 margin_px: float = 60.0) -> np.ndarray:
+    """``n`` random facing poses (n, 4, 4) with every sphere inside every camera's image.
+
+    Positions are drawn along rays of the first camera (distance from it in
+    ``distance_mm``); tilts up to ``max_tilt_deg``, any spin.
+    """
+    ref = rig.cameras[0]
+    out = []
+    while len(out) < n:
+        px = np.array([rng.uniform(0.1, 0.9) * ref.width, rng.uniform(0.1, 0.9) * ref.height])
+        position = ref.centre_world_mm + ref.rays_world(px)[0] * rng.uniform(*distance_mm)
+        pose = facing_pose(position, np.radians(rng.uniform(0, max_tilt_deg)), rng.uniform(0, 2 * np.pi),
+                           rng.uniform(-np.pi, np.pi))
+        if all_visible(rig, probe, pose, margin_px=margin_px):
+            out.append(pose)
+    return np.array(out)
+
+
+def all_visible(rig: Rig, probe: ProbeGeometry, world_from_probe: np.ndarray, *, margin_px: float = 60.0) -> bool:
+    """Whether every sphere centre projects inside every image, ``margin_px`` from the border."""
+    centres = probe.sphere_centres_probe_mm @ world_from_probe[:3, :3].T + world_from_probe[:3, 3]
+    for cam in rig.cameras:
+        if np.any(cam.to_cam(centres)[:, 2] <= 0):
+            return False
+        px = cam.project(centres)
+        if not np.all(np.isfinite(px)) or not np.all(cam.in_image(px, margin_px=margin_px)):
+            return False
+    return True
+
+
+def pivot_poses(n: int, probe: ProbeGeometry, pivot_world_mm: np.ndarray, *, rng: np.random.Generator,
+                max_tilt_deg: float = 35.0) -> np.ndarray:
+    """Poses (n, 4, 4) that keep the tip on ``pivot_world_mm`` while the probe swings about it."""
+    out = []
+    for _ in range(n):
+        pose = facing_pose(np.zeros(3), np.radians(rng.uniform(5, max_tilt_deg)), rng.uniform(0, 2 * np.pi),
+                           rng.uniform(-0.6, 0.6))
+        pose[:3, 3] = pivot_world_mm - pose[:3, :3] @ probe.tip_probe_mm
+        out.append(pose)
+    return np.array(out)
+
+
+def probe_spheres(probe: ProbeGeometry, world_from_probe: np.ndarray) -> list[Sphere]:
+    """The probe's spheres in the world frame for one pose."""
+    centres = probe.sphere_centres_probe_mm @ world_from_probe[:3, :3].T + world_from_probe[:3, 3]
+    return [Sphere(c, float(d)) for c, d in zip(centres, probe.sphere_diameters_mm)]
+
+
+def render_probe(rig: Rig, probe: ProbeGeometry, world_from_probe: np.ndarray, *,
+                 settings: RenderSettings = RenderSettings(), extra: Sequence[Sphere] = (),
+                 occluders: dict[str, Sequence[Occluder]] | None = None,
+                 rng: np.random.Generator | None = None) -> list[np.ndarray]:
+    """Images (one per camera) of the probe in one pose, plus any extra spheres (strays)."""
+    spheres = probe_spheres(probe, world_from_probe) + list(extra)
+    return [r.image for r in render_rig(rig, spheres, settings=settings, occluders=occluders, rng=rng)]
+
+
+@dataclass(frozen=True)
+class WrittenSequence:
+    folder: Path
+    frames: int
+
+
+def write_sequence(folder: str | Path, rig: Rig, probe: ProbeGeometry, poses: np.ndarray, *,
+                   settings: RenderSettings = RenderSettings(), rng: np.random.Generator,
+                   progress: Callable[[int, int], None] | None = None) -> WrittenSequence:
+    """Render every pose and write a recorded sequence plus ``truth.json`` (the true poses and tips)."""
+    from measure.images import write_image
+
+    folder = Path(folder)
+    for cam in rig.cameras:
+        (folder / cam.name).mkdir(parents=True, exist_ok=True)
+    for n, pose in enumerate(poses):
+        for cam, image in zip(rig.cameras, render_probe(rig, probe, pose, settings=settings, rng=rng)):
+            write_image(folder / cam.name / f"{n:05d}.png", image)
+        if progress:
+            progress(n + 1, len(poses))
+    tips = poses[:, :3, :3] @ probe.tip_probe_mm + poses[:, :3, 3]
+    (folder / "truth.json").write_text(json.dumps({
+        "world_from_probe": poses.tolist(), "tip_world_mm": tips.tolist(),
+        "tip_probe_mm": probe.tip_probe_mm.tolist(),
+    }))
+    return WrittenSequence(folder, len(poses))
