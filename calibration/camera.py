@@ -212,7 +212,11 @@ class Camera:
             done = np.abs(step).max(axis=1) <= _NEWTON_TOL * (1 + np.abs(cur).max(axis=1))
             active[idx[done | ~np.isfinite(step).all(axis=1)]] = False
         resid = np.abs(self._distort_no_tilt(xy) - target).max(axis=1)
-        xy[~(resid < 1e-12 * (1 + np.abs(target).max(axis=1)))] = np.nan
+        jac = self._distort_jacobian(xy)
+        det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+        # A root where the lens map folds back (det <= 0) or points the other way is not the image.
+        valid = (resid < 1e-12 * (1 + np.abs(target).max(axis=1))) & (det > 0) & (np.sum(xy * target, axis=1) >= 0)
+        xy[~valid] = np.nan
         return xy
 
     # -------------------------------------------------------------- projection

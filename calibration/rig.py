@@ -7,6 +7,7 @@ the reference. See ``configs/rig.toml`` for an example and
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -81,6 +82,8 @@ def load_rig(path: str | Path) -> Rig:
     units = top.str("units", "mm", choices=("mm",))
     raw_cameras = top.tables("camera")
     top.finish()
+    if not raw_cameras:
+        raise ConfigError(f"{path}: key 'camera': no cameras; give one [[camera]] table per camera")
     cameras = []
     for index, raw in enumerate(raw_cameras):
         label = raw.get("name", index) if isinstance(raw, dict) else index
@@ -103,7 +106,7 @@ def rig_to_toml(rig: Rig) -> str:
         dist = cam.dist[: cam.dist_length]
         lines += [
             "[[camera]]",
-            f'name = "{cam.name}"',
+            f"name = {json.dumps(cam.name)}",
             f"width = {cam.width}",
             f"height = {cam.height}",
             f"fx = {_fmt(cam.fx)}",

@@ -48,6 +48,10 @@ def _finite(values) -> list | None:
     return None if not all(math.isfinite(v) for v in out) else out
 
 
+def _pair(values: list | None) -> str:
+    return "(      n/a,       n/a)" if values is None else f"({values[0]:9.3f}, {values[1]:9.3f})"
+
+
 def run(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
     if len(args.images) > len(rig):
@@ -90,8 +94,7 @@ def run(args: argparse.Namespace) -> int:
         dia = "" if s["diameter_mm"] is None else f"  diameter {s['diameter_mm']:.4f} mm"
         print(f"sphere {n}: {where}{dia}  reprojection rms {s['reprojection_rms_px']:.4f} px")
         for name, v in s["views"].items():
-            print(f"  {name:>8}: centre ({v['center_px'][0]:9.3f}, {v['center_px'][1]:9.3f}) px  "
-                  f"ellipse centre ({v['ellipse_center_px'][0]:9.3f}, {v['ellipse_center_px'][1]:9.3f}) px  "
+            print(f"  {name:>8}: centre {_pair(v['center_px'])} px  ellipse centre {_pair(v['ellipse_center_px'])} px  "
                   f"{v['inliers']}/{v['edge_points']} edge points")
     for note in notes:
         print(f"note: {note}")

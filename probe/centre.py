@@ -44,6 +44,10 @@ log = logging.getLogger(__name__)
 Method = Literal["ellipse", "cone-linear", "cone-nonlinear", "best"]
 METHODS: tuple[str, ...] = ("ellipse", "cone-linear", "cone-nonlinear", "best")
 MIN_EDGE_POINTS = 12
+# A sphere that fills more than ~70 deg of view is no CMM target; such "cones" come from straight edges.
+MAX_HALF_ANGLE_RAD = 0.6
+# Edge points whose spread across their main direction is below this fraction lie on a line.
+MIN_SPREAD_RATIO = 1e-2
 
 
 @dataclass(frozen=True, eq=False)
@@ -371,8 +375,24 @@ def fit_centre(camera: Camera, rays: np.ndarray, *, method: Method = "best",
     rays = np.asarray(rays, dtype=np.float64)
     if rays.ndim != 2 or rays.shape[1] != 3:
         raise ValueError(f"rays must have shape (N, 3), got {rays.shape}")
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
     if len(rays) < MIN_EDGE_POINTS:
         return FitFailure(method, f"too few edge points ({len(rays)} < {MIN_EDGE_POINTS})")
+    if np.any(rays[:, 2] <= 0):
+        raise ValueError("rays must point forward (z > 0)")
+    xy = rays[:, :2] / rays[:, 2:3]
+    sv = np.linalg.svd(xy - xy.mean(axis=0), compute_uv=False)
+    if not sv[1] > MIN_SPREAD_RATIO * sv[0]:
+        return FitFailure(method, "edge points lie on a line: no rim through them")
+    fit = _fit(camera, rays, method, rng)
+    if fit and method != "ellipse" and not (0 < fit.half_angle_rad < MAX_HALF_ANGLE_RAD and fit.axis_cam[2] > 0):
+        return FitFailure(method, f"no plausible cone through the edge points (half-angle "
+                                  f"{np.degrees(fit.half_angle_rad):.1f} deg)")
+    return fit
+
+
+def _fit(camera: Camera, rays: np.ndarray, method: str, rng) -> CentreFit | FitFailure:
     if method == "ellipse":
         centre = ellipse_centre_px(camera, rays)
         if centre is None:

@@ -16,6 +16,12 @@ and for any symmetric blur:
 
 with ``A`` and ``B`` the levels on either side and ``2m + 1`` the window.
 
+Blur along the edge smooths the column sums across columns, which moves a
+curved edge inward by ``c sigma^2 = kappa sigma^2 / 2`` (the convolution of a
+parabola with a Gaussian); ``sigma`` is measured per sphere from the second
+moment of the edge profiles and the shift undone with the silhouette's mean
+curvature, so the rim is unbiased for any blur.
+
 References
 ----------
 A. Trujillo-Pino, K. Krissian, M. Aleman-Flores, D. Santana-Cedres,
@@ -120,12 +126,12 @@ def rim_edges(image: np.ndarray, blob: Blob, *, max_blur_sigma_px: float = 1.5,
         img = roi.T if transpose else roi
         rows, cols = np.nonzero(pick.T if transpose else pick)
         if rows.size:
-            sums, level_a, level_b = _window_sums(img, rows, cols, m)
-            parts.append((rows, cols, sums, level_a, level_b, np.full(rows.size, transpose)))
+            sums, level_a, level_b, spread = _window_sums(img, rows, cols, m)
+            parts.append((rows, cols, sums, level_a, level_b, spread, np.full(rows.size, transpose)))
     if not parts:
         empty = np.zeros((0, 2))
         return EdgePoints(empty, empty, np.zeros(0), np.zeros(0))
-    rows, cols, sums, level_a, level_b, transposed = (np.concatenate(x) for x in zip(*parts))
+    rows, cols, sums, level_a, level_b, spread, transposed = (np.concatenate(x) for x in zip(*parts))
     inside_is_a = np.abs(level_a - blob.inside_level) < np.abs(level_b - blob.inside_level)
     inside = np.where(inside_is_a, level_a, level_b)
     outside = np.where(inside_is_a, level_b, level_a)
@@ -139,6 +145,7 @@ def rim_edges(image: np.ndarray, blob: Blob, *, max_blur_sigma_px: float = 1.5,
     level_a = np.where(inside_is_a, inside, outside)
     level_b = np.where(inside_is_a, outside, inside)
     y_edge, x_edge, slope, curv, keep = _pae(sums, rows, cols, level_a, level_b, m)
+    blur_var = _blur_variance(spread, slope, keep)
     # Tangent (1, slope) in (x, y) of this orientation; the normal points from A toward B,
     # which is outward when A is the inside.
     norm = np.hypot(slope, 1.0)
@@ -148,8 +155,12 @@ def rim_edges(image: np.ndarray, blob: Blob, *, max_blur_sigma_px: float = 1.5,
     nx, ny = np.where(transposed, ny, nx), np.where(transposed, nx, ny)
     step = np.abs(level_a - level_b)
     keep &= step >= min_contrast_fraction * contrast
-    return EdgePoints(np.column_stack([x_edge + e0, y_edge + f0])[keep], np.column_stack([nx, ny])[keep],
-                      step[keep], curv[keep])
+    # Undo the inward shift of blur along the curved rim (module docstring), c sigma^2 with the
+    # silhouette's mean curvature: one point's own c is far noisier than its position, and the
+    # rim's departure from a circle leaves a symmetric pattern that moves no centre.
+    shift = blur_var / (2.0 * max(blob.radius_px, 1.0))
+    points = np.column_stack([x_edge + e0 + shift * nx, y_edge + f0 + shift * ny])
+    return EdgePoints(points[keep], np.column_stack([nx, ny])[keep], step[keep], curv[keep])
 
 
 def _smooth_along(values: np.ndarray, half: int = 15) -> np.ndarray:
@@ -165,8 +176,23 @@ def _smooth_along(values: np.ndarray, half: int = 15) -> np.ndarray:
     return np.where(np.abs(resid) < 4 * sigma, med, values)
 
 
+def _blur_variance(spread: np.ndarray, slope: np.ndarray, keep: np.ndarray) -> float:
+    """The PSF's variance, px^2, from the edge profiles' second moments (median over the rim).
+
+    A blurred step sampled along a column at slope ``b`` has a difference profile of
+    variance ``sigma^2 (1 + b^2) + (b^2 + 2) / 12`` (the PSF stretched along the column,
+    the pixel's footprint across the sloped edge, and the two pixel boxes of a difference).
+    """
+    if not np.any(keep):
+        return 0.0
+    b2 = slope[keep] ** 2
+    est = (spread[keep] - (b2 + 2) / 12.0) / (1 + b2)
+    return float(max(np.median(est), 0.0))
+
+
 def _window_sums(img: np.ndarray, rows: np.ndarray, cols: np.ndarray, m: int):
-    """Column sums (N, 3) over ``2m + 1`` rows at columns -1, 0, +1, and the levels at both ends."""
+    """Column sums (N, 3) over ``2m + 1`` rows at columns -1, 0, +1, the levels at both ends, and the
+    second moment (px^2) of the centre column's difference profile."""
     offsets = np.arange(-m, m + 1)
     rr = rows[:, None] + offsets[None, :]
     sums = np.stack([img[rr, (cols + dc)[:, None]].sum(axis=1) for dc in (-1, 0, 1)], axis=1)
@@ -174,7 +200,15 @@ def _window_sums(img: np.ndarray, rows: np.ndarray, cols: np.ndarray, m: int):
     cc = cols[:, None] + np.arange(-2, 3)[None, :]
     level_a = 0.5 * (img[(rows - m)[:, None], cc].mean(axis=1) + img[(rows - m + 1)[:, None], cc].mean(axis=1))
     level_b = 0.5 * (img[(rows + m)[:, None], cc].mean(axis=1) + img[(rows + m - 1)[:, None], cc].mean(axis=1))
-    return sums, level_a, level_b
+    profile = img[rr, cols[:, None]]
+    diff = np.diff(profile, axis=1)
+    diff *= np.sign(diff.sum(axis=1, keepdims=True))
+    pos = offsets[:-1] + 0.5
+    total = diff.sum(axis=1)
+    total = np.where(np.abs(total) > 1e-9, total, 1.0)
+    mean = (diff * pos).sum(axis=1) / total
+    spread = (diff * (pos[None, :] - mean[:, None]) ** 2).sum(axis=1) / total
+    return sums, level_a, level_b, spread
 
 
 def _pae(sums: np.ndarray, rows: np.ndarray, cols: np.ndarray, level_a: np.ndarray, level_b: np.ndarray,

@@ -85,8 +85,10 @@ def locate_blob(camera: Camera, image: np.ndarray, blob: Blob, *, method: Method
         if np.count_nonzero(rest) >= max(MIN_EDGE_POINTS, 0.2 * len(rays)):
             second = fit_centre(camera, rays[rest], method=method, rng=rng)
             radius = camera.focal_px * np.tan(second.half_angle_rad) if second else 0.0
-            upper = max_radius_px or np.inf
-            if (second and second.inlier_count >= 0.15 * len(rays) and min_radius_px <= radius <= upper
+            # The second sphere shares the blob: no larger than it, centred within it.
+            upper = min(max_radius_px or np.inf, 1.2 * blob.radius_px)
+            near = bool(second) and np.linalg.norm(second.centre_px - blob.centre_px) < 1.5 * blob.radius_px
+            if (second and near and second.inlier_count >= 0.15 * len(rays) and min_radius_px <= radius <= upper
                     and second.rms_residual_px < 3 * max(fit.rms_residual_px, 0.02)):
                 idx = np.flatnonzero(rest)
                 keep = np.zeros(len(rays), dtype=bool)

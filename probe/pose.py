@@ -173,7 +173,7 @@ def candidates_from_views(rig: Rig, per_view: Sequence[ImageResult], *, epipolar
     return out
 
 
-def _hypotheses(candidates: Sequence[Candidate], probe: ProbeGeometry,
+def assign_spheres(candidates: Sequence[Candidate], probe: ProbeGeometry,
                 options: PoseOptions) -> list[tuple[float, dict[int, int]]]:
     """Consistent assignments {candidate index: probe index} with their RMS, from triplet seeds.
 
@@ -298,7 +298,7 @@ def solve_probe_pose(rig: Rig, candidates: Sequence[Candidate], probe: ProbeGeom
     """
     if len(candidates) < options.min_spheres:
         return ProbePose("too few spheres", f"{len(candidates)} spheres located, {options.min_spheres} needed")
-    hyps = _hypotheses(candidates, probe, options)
+    hyps = assign_spheres(candidates, probe, options)
     if not hyps or len(hyps[0][1]) < options.min_spheres:
         return ProbePose("too few spheres", f"no {options.min_spheres} located spheres match the probe's layout")
     rms, assign = hyps[0]

@@ -68,7 +68,9 @@ class RenderSettings:
     """How the camera turns light into numbers.
 
     ``background`` and ``foreground`` are fractions of full scale; ``noise_dn``
-    is the read-noise sigma in digital numbers of the chosen bit depth.
+    is the read-noise sigma in digital numbers of the chosen bit depth;
+    ``light_dir_cam`` points from the sphere toward the light (camera frame:
+    the default is up, left and toward the camera).
     """
 
     bit_depth: Literal[8, 16] = 8
@@ -236,8 +238,8 @@ def _shade(camera: Camera, centre_cam: np.ndarray, radius: float, box, settings:
     disc = b * b - (centre_cam @ centre_cam - radius * radius)
     depth = b - np.sqrt(np.clip(disc, 0, None))
     normal = (rays * depth[..., None] - centre_cam) / radius
-    light = -np.asarray(settings.light_dir_cam, dtype=np.float64)
-    light /= np.linalg.norm(light)
+    light = np.asarray(settings.light_dir_cam, dtype=np.float64)
+    light = light / np.linalg.norm(light)
     lambert = np.clip(normal @ light, 0, 1)
     # Where the ray misses (rim pixels' outer parts), the limb value holds.
     lambert[disc < 0] = 0

@@ -184,6 +184,13 @@ def fit_sphere_to_rims(cameras: Sequence[Camera], rays_world: Sequence[np.ndarra
     fit_radius : bool
         Estimate the radius too (two or more views make it observable).
     """
+    if len(cameras) != len(rays_world) or not cameras:
+        raise ValueError(f"need one ray set per camera, got {len(cameras)} cameras and {len(rays_world)} ray sets")
+    if fit_radius and len(cameras) < 2:
+        raise ValueError("a free radius needs two or more views: from one view distance and size trade off")
+    n_rays = sum(len(r) for r in rays_world)
+    if n_rays < (4 if fit_radius else 3) + 1:
+        raise ValueError(f"{n_rays} rim rays cannot determine a sphere")
     origins = [cam.centre_world_mm for cam in cameras]
     focals = [cam.focal_px for cam in cameras]
     centre = np.asarray(centre_world_mm, dtype=np.float64).copy()
