@@ -15,7 +15,7 @@ from probe.render import RenderSettings, Sphere, render_view
 EDGE_EXACT_TOL_PX = 0.005
 # Single points near 45 degrees (where the sums switch from columns to rows) are the worst.
 EDGE_EXACT_MAX_PX = 0.05
-# With the default blur (0.9 px) on a mid-size rim: the brief's bound.
+# Blurred rims (0.6-1.5 px), after the blur correction.
 EDGE_BLURRED_TOL_PX = 0.005
 # Edge scatter relative to the partial-area prediction noise * sqrt(2 m + 1) / contrast.
 SCATTER_RATIO_BOUNDS = (0.7, 1.5)
@@ -43,7 +43,7 @@ def blur_free(small_camera):
 
 @pytest.fixture(scope="module")
 def blurred(small_camera):
-    return _edges(small_camera, MID_SPHERE, RenderSettings(noise_dn=0.0))
+    return _edges(small_camera, MID_SPHERE, RenderSettings(noise_dn=0.0, bit_depth=16))
 
 
 def test_blur_free_edges_lie_on_the_true_rim(blur_free):
@@ -104,18 +104,33 @@ def test_cross_method_mid_level_crossing(small_camera, blurred):
 
 
 def test_edges_unbiased_at_the_largest_tolerated_blur(small_camera):
-    _, _, _, dist = _edges(small_camera, SMALL_SPHERE, RenderSettings(noise_dn=0.0, blur_sigma_px=1.5))
+    _, _, _, dist = _edges(small_camera, SMALL_SPHERE, RenderSettings(noise_dn=0.0, blur_sigma_px=1.5, bit_depth=16))
     assert abs(np.median(dist)) < EDGE_BLURRED_TOL_PX
 
 
 def test_blur_does_not_bias_the_rim(small_camera):
-    """The blur correction holds over the tolerated range, and a sharp image stays exact."""
+    """The blur correction holds over the tolerated range, and a sharp image stays exact.
+
+    16 bit: noise-free 8-bit quantisation without dither biases the tails of the
+    edge profile by itself (about 0.015 px inward); see the dithered test below.
+    """
     medians = []
     for sigma in (0.0, 0.6, 0.9, 1.2, 1.5):
-        _, _, _, dist = _edges(small_camera, SMALL_SPHERE, RenderSettings(noise_dn=0.0, blur_sigma_px=sigma))
+        _, _, _, dist = _edges(small_camera, SMALL_SPHERE,
+                               RenderSettings(noise_dn=0.0, blur_sigma_px=sigma, bit_depth=16))
         medians.append(float(np.median(dist)))
     assert abs(medians[0]) < EDGE_EXACT_TOL_PX
     assert max(abs(m) for m in medians) < EDGE_BLURRED_TOL_PX
+
+
+def test_eight_bit_with_sensor_noise_is_unbiased(small_camera):
+    """Real 8-bit images carry at least ~1 DN of noise, which dithers the quantisation."""
+    medians = []
+    for seed in range(4):
+        _, _, _, dist = _edges(small_camera, MID_SPHERE, RenderSettings(noise_dn=1.0, blur_sigma_px=1.2),
+                               rng=np.random.default_rng(seed))
+        medians.append(float(np.median(dist)))
+    assert abs(np.mean(medians)) < EDGE_BLURRED_TOL_PX
 
 
 @pytest.mark.parametrize("noise_dn", [2.0, 5.0])
