@@ -55,6 +55,9 @@ def register(subparsers) -> None:
     source.add_argument("--poses", type=Path, metavar="PATH",
                         help="a folder of 4x4 text files (world_from_probe, mm; sorted by name), "
                              "one such file, or a CSV of 16 numbers a row (row-major 4x4)")
+    source.add_argument("--sequence", type=Path, metavar="DIR",
+                        help="tracked frames: a recorded sequence (one folder per camera); needs --rig and --probe")
+    p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig file, for --sequence")
     p.add_argument("--method", choices=METHODS, default="robust",
                    help="robust: RANSAC then least squares on the inliers (default); "
                         "algebraic: one-step least squares; sphere: sphere fit to the probe origin")
@@ -70,8 +73,34 @@ def register(subparsers) -> None:
 
 
 def _poses(args) -> PoseSet:
-    """The poses to calibrate from; the one place a new source (camera frames) plugs in."""
-    return read_poses(args.poses)
+    """The poses to calibrate from: recorded poses, or the probe tracked in recorded frames."""
+    if args.poses is not None:
+        return read_poses(args.poses)
+    if args.rig is None or args.probe is None:
+        raise UserError("--sequence needs --rig RIG.toml and --probe PROBE.toml")
+    from calibration.rig import load_rig
+    from measure.sources import SequenceSource
+    from probe.pose import track_frame
+
+    rig = load_rig(args.rig)
+    probe = load_probe(args.probe)
+    source = SequenceSource(args.sequence, rig)
+    poses, labels, skipped = [], [], 0
+    for frame in source:
+        pose, _ = track_frame(rig, frame.images, probe)
+        if pose:
+            poses.append(pose.world_from_probe)
+            labels.append(f"frame {frame.index}")
+        else:
+            skipped += 1
+            log.info("frame %d: %s: %s", frame.index, pose.status, pose.reason)
+        print(f"\rtracked {frame.index + 1}/{len(source)} frames", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    if skipped:
+        log.warning("%d of %d frames gave no pose and are left out", skipped, len(source))
+    if not poses:
+        raise UserError(f"{args.sequence}: the probe was not tracked in any frame")
+    return PoseSet(world_from_probe=np.array(poses), labels=tuple(labels), source=Path(args.sequence))
 
 
 def run(args) -> int:

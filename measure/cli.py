@@ -19,6 +19,7 @@ COMMAND_MODULES = (
 # Modules that each add one ``spherecmm calibrate <what>`` through ``register(subparsers)``.
 CALIBRATE_MODULES = (
     "calibration.cmd_cameras",
+    "calibration.cmd_probe",
     "calibration.cmd_tip",
 )
 
