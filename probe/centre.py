@@ -318,25 +318,30 @@ def fit_cone_robust(camera: Camera, rays: np.ndarray, *, rng: np.random.Generato
     if cond < 1e-3:
         return FitFailure("best", "edge points lie on a line: no cone through them")
     best_axis, best_half = n0, float(np.arccos(np.clip(d0, -1, 1)))
-    best_score = np.sum(np.minimum((_angles(best_axis, rays) - best_half) ** 2 * f * f, outlier_px**2))
     tol2 = outlier_px**2
-    samples = rng.integers(0, n, size=(ransac_iterations, 3))
-    for i, j, k in samples:
-        if i == j or j == k or i == k:
-            continue
-        normal = np.cross(rays[j] - rays[i], rays[k] - rays[i])
-        norm = np.linalg.norm(normal)
-        if norm < 1e-18:
-            continue
-        normal /= norm
-        d = normal @ rays[i]
-        if d < 0:
-            normal, d = -normal, -d
-        half = np.arccos(min(d, 1.0))
-        r2 = (_angles(normal, rays) - half) ** 2 * f * f
-        score = np.sum(np.minimum(r2, tol2))
-        if score < best_score:
-            best_axis, best_half, best_score = normal, half, score
+    best_score = (np.sum(np.minimum((_angles(best_axis, rays) - best_half) ** 2 * f * f, tol2))
+                  if best_half < MAX_HALF_ANGLE_RAD else np.inf)
+    # All samples at once: the plane through three unit rays has normal (u_j - u_i) x (u_k - u_i).
+    idx = rng.integers(0, n, size=(ransac_iterations, 3))
+    idx = idx[(idx[:, 0] != idx[:, 1]) & (idx[:, 1] != idx[:, 2]) & (idx[:, 0] != idx[:, 2])]
+    normals = np.cross(rays[idx[:, 1]] - rays[idx[:, 0]], rays[idx[:, 2]] - rays[idx[:, 0]])
+    norms = np.linalg.norm(normals, axis=1)
+    good = norms > 1e-18
+    normals = normals[good] / norms[good, None]
+    d = np.einsum("ij,ij->i", normals, rays[idx[good, 0]])
+    normals *= np.where(d < 0, -1.0, 1.0)[:, None]
+    halves = np.arccos(np.clip(np.abs(d), -1, 1))
+    # Only cones a sphere can make: straight edges (occluders) give half-angles near 90 deg.
+    plausible = halves < MAX_HALF_ANGLE_RAD
+    normals, halves = normals[plausible], halves[plausible]
+    if len(normals):
+        r2 = (np.arccos(np.clip(rays @ normals.T, -1, 1)) - halves[None, :]) ** 2 * f * f
+        scores = np.sum(np.minimum(r2, tol2), axis=0)
+        k = int(np.argmin(scores))
+        if scores[k] < best_score:
+            best_axis, best_half, best_score = normals[k], float(halves[k]), scores[k]
+    if not np.isfinite(best_score):
+        return FitFailure("best", "no plausible cone through the edge points")
     axis, half = best_axis, best_half
     consensus = (_angles(axis, rays) - half) ** 2 * f * f < tol2
     if np.count_nonzero(consensus) < MIN_EDGE_POINTS:

@@ -45,8 +45,8 @@ def _decimation(min_radius_px: float) -> int:
 
 
 def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px: float = 8.0,
-               max_radius_px: float | None = None, min_solidity: float = 0.9,
-               min_axis_ratio: float = 0.5) -> list[Blob]:
+               max_radius_px: float | None = None, min_solidity: float = 0.75,
+               min_axis_ratio: float = 0.4) -> list[Blob]:
     """Find sphere images in a grey image.
 
     Parameters
@@ -59,9 +59,10 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
         Plausible silhouette radii, full-resolution pixels.
     min_solidity : float
         Least area / convex-hull area; a sphere partly hidden by a straight
-        occluder stays convex, clutter does not.
+        occluder stays convex, clutter does not. Two spheres overlapping in the
+        image make one blob of solidity down to about 0.8: the locator fits both.
     min_axis_ratio : float
-        Least minor / major axis of the silhouette.
+        Least minor / major axis of the silhouette (two touching spheres: 0.5).
 
     Returns
     -------
@@ -87,30 +88,41 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
         sign = 1.0 if pol == "bright" else -1.0
         # Work on "brightness above background" so both polarities share one path.
         lifted = sign * (small - bg)
-        pending = [((0, 0, lifted.shape[1], lifted.shape[0]), step, 0)]
-        while pending:
-            (x0, y0, x1, y1), level, depth = pending.pop()
+
+        def search(x0: int, y0: int, x1: int, y1: int, level: float, depth: int) -> list[Blob]:
+            """Blobs in a box at a level; each component is first split at half its own height,
+            so a sphere merged with dimmer clutter (an occluder, a reflection) comes out alone."""
+            found: list[Blob] = []
             sub = lifted[y0:y1, x0:x1]
             count, labels, stats, _ = cv2.connectedComponentsWithStats((sub > level).astype(np.uint8), connectivity=8)
             for label in range(1, count):
                 x, y, w, h, area = stats[label]
                 if area < min_area:
                     continue
-                x, y = x + x0, y + y0
-                blob = None
-                if area <= max_area:
-                    margin = int(0.25 * max(w, h) * factor) + 12
-                    box = (max(x * factor - margin, 0), max(y * factor - margin, 0),
-                           min((x + w) * factor + margin, width), min((y + h) * factor + margin, height))
-                    blob = _check(image, box, pol, min_radius_px, max_radius_px, min_solidity, min_axis_ratio)
-                if blob is not None:
-                    blobs.append(blob)
-                elif depth < 3:
-                    # A sphere merged with dimmer clutter: split at half the component's own height.
-                    values = sub[y - y0:y - y0 + h, x - x0:x - x0 + w][labels[y - y0:y - y0 + h, x - x0:x - x0 + w] == label]
+                inner: list[Blob] = []
+                if depth < 3:
+                    values = sub[y:y + h, x:x + w][labels[y:y + h, x:x + w] == label]
                     higher = 0.5 * float(np.percentile(values, 95))
                     if higher > level + step:
-                        pending.append(((x, y, x + w, y + h), higher, depth + 1))
+                        inner = search(x0 + x, y0 + y, x0 + x + w, y0 + y + h, higher, depth + 1)
+                        # The split only counts if it removed a real part of the component.
+                        split_area = sum(np.pi * (b.radius_px / factor) ** 2 for b in inner)
+                        if inner and split_area > 0.7 * area:
+                            inner = []
+                if inner:
+                    found += inner
+                    continue
+                if area <= max_area:
+                    cx, cy = x0 + x, y0 + y
+                    margin = int(0.25 * max(w, h) * factor) + 12
+                    box = (max(cx * factor - margin, 0), max(cy * factor - margin, 0),
+                           min((cx + w) * factor + margin, width), min((cy + h) * factor + margin, height))
+                    blob = _check(image, box, pol, min_radius_px, max_radius_px, min_solidity, min_axis_ratio)
+                    if blob is not None:
+                        found.append(blob)
+            return found
+
+        blobs += search(0, 0, lifted.shape[1], lifted.shape[0], step, 0)
     blobs.sort(key=lambda b: (b.centre_px[1], b.centre_px[0]))
     return blobs
 

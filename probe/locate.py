@@ -14,6 +14,10 @@ from probe.edges import EdgePoints, rim_edges
 
 log = logging.getLogger(__name__)
 
+# The least share of a blob's edge points on the chosen rim: two equal spheres overlapping
+# in the image each keep a little under half; clutter keeps far less.
+MIN_RIM_FRACTION = 0.25
+
 
 @dataclass(frozen=True, eq=False)
 class SphereImage:
@@ -79,6 +83,8 @@ def locate_blob(camera: Camera, image: np.ndarray, blob: Blob, *, method: Method
     if not fit:
         assert isinstance(fit, FitFailure)
         return Rejected(where, fit.reason)
+    if fit.inlier_count < MIN_RIM_FRACTION * len(rays):
+        return Rejected(where, f"no rim: only {fit.inlier_count} of {len(rays)} edge points agree on one sphere")
     found = [_sphere_image(camera, blob, edges, rays, fit, method)]
     if method == "best":
         rest = ~fit.inliers
