@@ -15,6 +15,9 @@ COMMAND_MODULES = (
     "measure.cmd_track",
     "measure.cmd_paper",
     "measure.cmd_stage",
+    "measure.cmd_verify",
+    "measure.cmd_session",
+    "measure.cmd_review",
 )
 # Modules that each add one ``spherecmm calibrate <what>`` through ``register(subparsers)``.
 CALIBRATE_MODULES = (

@@ -212,7 +212,7 @@ def write_fig5(out: Path, study: paper.MissingEdgeStudy) -> list[Path]:
     return [out / "fig5.csv", out / "fig5.png"]
 
 
-def _plot_stage(path: Path, tracks: dict[str, paper.StageTrack], title: str) -> None:
+def plot_stage_tracks(path: Path, tracks: dict[str, paper.StageTrack], title: str) -> None:
     """D1 (a) and D2 (b) per method; the lower row repeats the cone methods in micrometres."""
     plt = _pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.6))
@@ -270,9 +270,9 @@ def write_stage(out: Path, exp: paper.StageExperiment) -> list[Path]:
                                           "cone_linear_v_px", "delta_u_px", "delta_v_px", "true_u_px",
                                           "true_v_px"), rows)
     n = len(exp.truth_world_mm)
-    _plot_stage(out / "fig7.png", exp.full,
+    plot_stage_tracks(out / "fig7.png", exp.full,
                 f"Fig. 7 (simulated): {exp.diameter_mm:g} mm ball, {n - 1} steps of {exp.step_mm:g} mm, whole rim")
-    _plot_stage(out / "fig9.png", exp.quarter,
+    plot_stage_tracks(out / "fig9.png", exp.quarter,
                 f"Fig. 9 (simulated): {exp.removed_quadrant} quarter of each rim removed")
     return [out / name for name in ("stage_rig.toml", "stage_centres.csv", "stage_distances.csv",
                                     "stage_table1.csv", "fig7.png", "fig9.png")]

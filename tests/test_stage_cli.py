@@ -60,7 +60,7 @@ def assert_one_line_error(code: int, err: str, *fragments: str) -> None:
 def test_the_example_stage_files_load():
     zaber = load_stage_config(REPO / "configs" / "stage.toml")
     assert zaber.protocol == "zaber" and zaber.zaber.device == 1 and zaber.mm_per_unit == 0.000047625
-    assert (zaber.travel_min_mm, zaber.travel_max_mm) == (0.0, 50.0)
+    assert (zaber.travel_min_mm, zaber.travel_max_mm) == (0.0, 150.0)
     grbl = load_stage_config(REPO / "configs" / "stage-grbl.toml")
     assert grbl.protocol == "grbl" and grbl.grbl.axis == "X" and grbl.grbl.feed_mm_per_min == 600.0
     assert grbl.mm_per_unit == 1.0

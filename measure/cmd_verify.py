@@ -1,0 +1,147 @@
+"""`spherecmm verify-stage`: the paper's stage experiment (section 4) on a stage and a rig."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from calibration.rig import load_rig, write_rig
+from measure import paper
+from measure.cmd_paper import plot_stage_tracks
+from measure.errors import UserError
+from measure.verify import RecordedStops, SimulatedBall, check_path, run_verification, table, write_rerun
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "verify-stage", help="step a stage, locate the ball at each stop, report D1 and D2 per centre method",
+        description="Home the stage, step it N times by S mm, capture a synchronised set of images at each stop, "
+                    "locate the ball by every centre method and report D1 and D2 (Geng et al. 2019, eq. 12-13). "
+                    "Without hardware: --stage STAGE.toml --emulate (the simulated rig renders the ball where the "
+                    "emulated stage put it). Offline: --frames DIR --step MM.")
+    p.add_argument("--stage", metavar="STAGE.toml", help="stage file")
+    p.add_argument("--port", help="serial port (default: the stage file's)")
+    p.add_argument("--emulate", action="store_true", help="run the stage's protocol emulator on a pseudo-terminal")
+    p.add_argument("--rig", metavar="RIG.toml", help="rig file (default for the simulated rig: the paper-like rig)")
+    p.add_argument("--source", default="sim", help="sim (simulated rig) or camera:I,J (live cameras)")
+    p.add_argument("--frames", metavar="DIR", help="offline: a recorded sequence, one frame per stop")
+    p.add_argument("--steps", type=int, default=paper.STAGE_STEPS)
+    p.add_argument("--step", type=float, default=paper.STAGE_STEP_MM, metavar="MM")
+    p.add_argument("--start", type=float, default=0.0, metavar="MM", help="stage position of the first stop")
+    p.add_argument("--seed", type=int, default=0, help="image noise of the simulated rig")
+    p.add_argument("--out", default="verify-out", metavar="DIR")
+    p.add_argument("--json", action="store_true", help="print report.json's content instead of the table")
+    p.set_defaults(func=run)
+
+
+def _progress(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.steps < 1 or not (math.isfinite(args.step) and args.step != 0):
+        raise UserError(f"--steps must be at least 1 and --step a non-zero number of mm (got {args.steps}, {args.step})")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    kept: list = []
+
+    def keep(i, position, images, located):
+        kept.append(images)
+
+    emulator = None
+    stage = None
+    try:
+        if args.frames:
+            if args.rig is None:
+                raise UserError("--frames needs --rig RIG.toml (the rig the sequence was recorded with)")
+            from measure.sources import SequenceSource
+
+            rig = load_rig(args.rig)
+            frames = list(SequenceSource(args.frames, rig))
+            if len(frames) < 2:
+                raise UserError(f"{args.frames}: {len(frames)} frame(s); a verification needs two stops or more")
+            steps = len(frames) - 1
+            source = RecordedStops(frames)
+            truth = None
+        else:
+            if args.stage is None:
+                raise UserError("give --stage STAGE.toml (add --emulate to run without hardware) or --frames DIR")
+            from measure.stage import load_stage_config, make_emulator, open_stage
+
+            config = load_stage_config(args.stage)
+            check_path(config, start_mm=args.start, steps=args.steps, step_mm=args.step)
+            port = args.port
+            if args.emulate:
+                emulator = make_emulator(config)
+                port = emulator.start()
+            stage = open_stage(config, port=port)
+            steps = args.steps
+            if args.source == "sim":
+                rig = load_rig(args.rig) if args.rig else paper.stage_rig()
+                start = np.array(paper.PAPER_PATH_START_WORLD_MM)
+                end = np.array(paper.PAPER_PATH_END_WORLD_MM)
+                direction = (end - start) / np.linalg.norm(end - start) * np.sign(args.step)
+                ball = SimulatedBall(rig, start, direction, origin_mm=args.start, rng=np.random.default_rng(args.seed),
+                                     true_position=emulator.position_mm if emulator is not None else None)
+                source, truth = ball, (lambda: ball.truths)
+            elif args.source.startswith("camera:"):
+                from measure.sources import open_source
+
+                if args.rig is None:
+                    raise UserError("live cameras need --rig RIG.toml")
+                rig = load_rig(args.rig)
+                live = open_source(args.source, rig)
+                source, truth = _LiveStops(live), None
+            else:
+                raise UserError(f"--source {args.source!r}: expected sim or camera:I,J")
+        result = run_verification(rig, source, stage=stage, steps=steps, step_mm=args.step, start_mm=args.start,
+                                  truth=truth, on_stop=keep, progress=_progress)
+    finally:
+        if stage is not None:
+            stage.close()
+        if emulator is not None:
+            emulator.stop()
+
+    summary = result.summary()
+    ok, verdict = result.acceptance()
+    summary["acceptance"] = {"ok": ok, "text": verdict}
+    (out / "report.json").write_text(json.dumps(_clean(summary), indent=1))
+    write_rig(out / "rig.toml", rig)
+    plot_stage_tracks(out / "verify.png", result.full, f"stage verification: {steps} steps of {args.step:g} mm, full rim")
+    plot_stage_tracks(out / "verify_quarter_rim.png", result.quarter,
+                      f"stage verification: {steps} steps of {args.step:g} mm, a quarter of each rim removed")
+    write_rerun(out / "verify.rrd", rig, result, kept)
+    if args.json:
+        print(json.dumps(_clean(summary)))
+    else:
+        print(f"stage verification: {steps} steps of {args.step:g} mm in {result.seconds:.0f} s")
+        print(table(result))
+        print(("PASS  " if ok else "FAIL  ") + verdict)
+        print(f"wrote {out / 'report.json'}, {out / 'verify.png'}, {out / 'verify_quarter_rim.png'}, "
+              f"{out / 'verify.rrd'}")
+    return 0
+
+
+class _LiveStops:
+    """Live cameras: the next synchronised frame after the stage has stopped."""
+
+    def __init__(self, live):
+        self._frames = iter(live)
+
+    def capture(self, stop: int, stage_position_mm: float):
+        return tuple(next(self._frames).images)
+
+
+def _clean(value):
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
