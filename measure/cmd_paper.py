@@ -1,4 +1,4 @@
-"""`spherecmm paper` (the sphere-centre paper's figures, regenerated) and `spherecmm demo` (its stage experiment).
+"""`spherecmm paper`: the sphere-centre paper's figures, regenerated.
 
 The computation lives in `measure.paper`; this module writes what it returns
 as CSV, PNG (matplotlib, Agg), ``summary.json`` and ``summary.md``, prints the
@@ -43,15 +43,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--keep-images", action="store_true", help="keep the stage images in DIR/stage_images")
     p.set_defaults(func=run_paper)
 
-    d = sub.add_parser(
-        "demo", help="the simulated stage experiment: D1/D2 of every centre method (what `make demo` runs)",
-        description="Render a 40 mm ball at 11 positions 10 mm apart seen by a 16 Mpx stereo rig, locate it "
-                    "with every centre method (whole rim and with a quarter removed) and print D1/D2 (eq. 12-13 "
-                    "of Geng et al. 2019).")
-    d.add_argument("--out", required=True, metavar="DIR", help="folder for the outputs (created)")
-    d.add_argument("--seed", default="0", metavar="S", help="seed of the image noise (default 0)")
-    d.add_argument("--keep-images", action="store_true", help="keep the rendered images in DIR/stage_images")
-    d.set_defaults(func=run_demo)
 
 
 # ------------------------------------------------------------------ arguments
@@ -477,23 +468,6 @@ def run_paper(args: argparse.Namespace) -> int:
     if exp is not None:
         status = _finish_stage(exp, started)
     print(f"wrote {len(written)} files to {out}/: " + ", ".join(p.name for p in written))
-    if status:
-        print("spherecmm: the acceptance figures were not met (see above)", file=sys.stderr)
-    return status
-
-
-def run_demo(args: argparse.Namespace) -> int:
-    seed = _integer(args.seed, "--seed", minimum=0)
-    out = _out_dir(args.out)
-    started = time.perf_counter()
-    exp = _stage(out, seed, args.keep_images)
-    written = write_stage(out, exp)
-    summary = paper.stage_summary(exp)
-    summary["run"] = {"command": "demo", "seed": seed, "seconds": round(time.perf_counter() - started, 1)}
-    written += write_summary(out, summary, exp)
-    status = _finish_stage(exp, started)
-    print(f"wrote {len(written)} files to {out}/: " + ", ".join(p.name for p in written)
-          + (f", and the images in {out / 'stage_images'}/" if args.keep_images else ""))
     if status:
         print("spherecmm: the acceptance figures were not met (see above)", file=sys.stderr)
     return status

@@ -43,87 +43,100 @@ def _progress(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.steps < 1 or not (math.isfinite(args.step) and args.step != 0):
-        raise UserError(f"--steps must be at least 1 and --step a non-zero number of mm (got {args.steps}, {args.step})")
-    out = Path(args.out)
+def simulated_ball(rig, *, start_mm: float, step_mm: float, seed: int, true_position=None) -> SimulatedBall:
+    """The paper's ball path (Table 2) carried by the stage, for the simulated rig."""
+    start = np.array(paper.PAPER_PATH_START_WORLD_MM)
+    end = np.array(paper.PAPER_PATH_END_WORLD_MM)
+    direction = (end - start) / np.linalg.norm(end - start) * np.sign(step_mm)
+    return SimulatedBall(rig, start, direction, origin_mm=start_mm, rng=np.random.default_rng(seed),
+                         true_position=true_position)
+
+
+def verify(*, config, rig, source_spec: str, out: Path, steps: int, step_mm: float, start_mm: float = 0.0,
+           seed: int = 0, port: str | None = None, emulate: bool = False, frames_dir: str | None = None):
+    """Run the verification and write report.json, the plots and the rerun recording into ``out``.
+
+    Returns the `VerificationResult` and the files written.
+    """
     out.mkdir(parents=True, exist_ok=True)
     kept: list = []
-
-    def keep(i, position, images, located):
-        kept.append(images)
-
-    emulator = None
-    stage = None
+    emulator = stage = None
     try:
-        if args.frames:
-            if args.rig is None:
-                raise UserError("--frames needs --rig RIG.toml (the rig the sequence was recorded with)")
+        if frames_dir is not None:
             from measure.sources import SequenceSource
 
-            rig = load_rig(args.rig)
-            frames = list(SequenceSource(args.frames, rig))
+            frames = list(SequenceSource(frames_dir, rig))
             if len(frames) < 2:
-                raise UserError(f"{args.frames}: {len(frames)} frame(s); a verification needs two stops or more")
-            steps = len(frames) - 1
-            source = RecordedStops(frames)
-            truth = None
+                raise UserError(f"{frames_dir}: {len(frames)} frame(s); a verification needs two stops or more")
+            steps, source, truth = len(frames) - 1, RecordedStops(frames), None
         else:
-            if args.stage is None:
-                raise UserError("give --stage STAGE.toml (add --emulate to run without hardware) or --frames DIR")
-            from measure.stage import load_stage_config, make_emulator, open_stage
+            from measure.stage import make_emulator, open_stage
 
-            config = load_stage_config(args.stage)
-            check_path(config, start_mm=args.start, steps=args.steps, step_mm=args.step)
-            port = args.port
-            if args.emulate:
+            check_path(config, start_mm=start_mm, steps=steps, step_mm=step_mm)
+            if emulate:
                 emulator = make_emulator(config)
                 port = emulator.start()
             stage = open_stage(config, port=port)
-            steps = args.steps
-            if args.source == "sim":
-                rig = load_rig(args.rig) if args.rig else paper.stage_rig()
-                start = np.array(paper.PAPER_PATH_START_WORLD_MM)
-                end = np.array(paper.PAPER_PATH_END_WORLD_MM)
-                direction = (end - start) / np.linalg.norm(end - start) * np.sign(args.step)
-                ball = SimulatedBall(rig, start, direction, origin_mm=args.start, rng=np.random.default_rng(args.seed),
-                                     true_position=emulator.position_mm if emulator is not None else None)
+            if source_spec == "sim":
+                ball = simulated_ball(rig, start_mm=start_mm, step_mm=step_mm, seed=seed,
+                                      true_position=emulator.position_mm if emulator is not None else None)
                 source, truth = ball, (lambda: ball.truths)
-            elif args.source.startswith("camera:"):
+            elif source_spec.startswith("camera:"):
                 from measure.sources import open_source
 
-                if args.rig is None:
-                    raise UserError("live cameras need --rig RIG.toml")
-                rig = load_rig(args.rig)
-                live = open_source(args.source, rig)
-                source, truth = _LiveStops(live), None
+                source, truth = _LiveStops(open_source(source_spec, rig)), None
             else:
-                raise UserError(f"--source {args.source!r}: expected sim or camera:I,J")
-        result = run_verification(rig, source, stage=stage, steps=steps, step_mm=args.step, start_mm=args.start,
-                                  truth=truth, on_stop=keep, progress=_progress)
+                raise UserError(f"--source {source_spec!r}: expected sim or camera:I,J")
+        result = run_verification(rig, source, stage=stage, steps=steps, step_mm=step_mm, start_mm=start_mm,
+                                  truth=truth, on_stop=lambda i, pos, images, located: kept.append(images),
+                                  progress=_progress)
     finally:
         if stage is not None:
             stage.close()
         if emulator is not None:
             emulator.stop()
-
     summary = result.summary()
     ok, verdict = result.acceptance()
     summary["acceptance"] = {"ok": ok, "text": verdict}
-    (out / "report.json").write_text(json.dumps(_clean(summary), indent=1))
-    write_rig(out / "rig.toml", rig)
-    plot_stage_tracks(out / "verify.png", result.full, f"stage verification: {steps} steps of {args.step:g} mm, full rim")
-    plot_stage_tracks(out / "verify_quarter_rim.png", result.quarter,
-                      f"stage verification: {steps} steps of {args.step:g} mm, a quarter of each rim removed")
-    write_rerun(out / "verify.rrd", rig, result, kept)
-    if args.json:
-        print(json.dumps(_clean(summary)))
+    files = [out / "report.json", out / "rig.toml", out / "verify.png", out / "verify_quarter_rim.png",
+             out / "verify.rrd"]
+    files[0].write_text(json.dumps(_clean(summary), indent=1))
+    write_rig(files[1], rig)
+    plot_stage_tracks(files[2], result.full, f"stage verification: {steps} steps of {step_mm:g} mm, full rim")
+    plot_stage_tracks(files[3], result.quarter,
+                      f"stage verification: {steps} steps of {step_mm:g} mm, a quarter of each rim removed")
+    write_rerun(files[4], rig, result, kept)
+    return result, files
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.steps < 1 or not (math.isfinite(args.step) and args.step != 0):
+        raise UserError(f"--steps must be at least 1 and --step a non-zero number of mm (got {args.steps}, {args.step})")
+    config = None
+    if args.frames:
+        if args.rig is None:
+            raise UserError("--frames needs --rig RIG.toml (the rig the sequence was recorded with)")
+    elif args.stage is None:
+        raise UserError("give --stage STAGE.toml (add --emulate to run without hardware) or --frames DIR")
     else:
+        from measure.stage import load_stage_config
+
+        config = load_stage_config(args.stage)
+        if args.source != "sim" and args.rig is None:
+            raise UserError("live cameras need --rig RIG.toml")
+    rig = load_rig(args.rig) if args.rig else paper.stage_rig()
+    result, files = verify(config=config, rig=rig, source_spec=args.source, out=Path(args.out), steps=args.steps,
+                           step_mm=args.step, start_mm=args.start, seed=args.seed, port=args.port,
+                           emulate=args.emulate, frames_dir=args.frames)
+    ok, verdict = result.acceptance()
+    if args.json:
+        print(json.dumps(json.loads(files[0].read_text())))
+    else:
+        steps = len(result.stage_positions_mm) - 1
         print(f"stage verification: {steps} steps of {args.step:g} mm in {result.seconds:.0f} s")
         print(table(result))
         print(("PASS  " if ok else "FAIL  ") + verdict)
-        print(f"wrote {out / 'report.json'}, {out / 'verify.png'}, {out / 'verify_quarter_rim.png'}, "
-              f"{out / 'verify.rrd'}")
+        print("wrote " + ", ".join(str(f) for f in files))
     return 0
 
 

@@ -239,8 +239,10 @@ def test_bad_arguments_are_one_line_and_exit_2(tmp_path, capsys, argv):
 
 
 def test_demo_and_paper_are_registered():
+    from measure import cmd_demo
+
     parser = build_parser()
-    assert parser.parse_args(["demo", "--out", "x"]).func is cmd_paper.run_demo
+    assert parser.parse_args(["demo", "--out", "x"]).func is cmd_demo.run
     args = parser.parse_args(["paper", "--out", "x", "--only", "fig3", "--keep-images"])
     assert args.func is cmd_paper.run_paper and args.keep_images
 
