@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "measure.cmd_paper",
     "measure.cmd_stage",
     "measure.cmd_verify",
+    "measure.cmd_demo",
     "measure.cmd_session",
     "measure.cmd_review",
 )
