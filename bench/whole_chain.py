@@ -99,18 +99,31 @@ def main(argv=None) -> int:
     say(f"tip calibration: {tip_cal.poses_used} poses, rms_3d_mm {tip_cal.rms_3d_mm:.4f}")
 
     test_poses = random_poses(args.test_poses, true_rig, true_probe, rng=rng)
-    errors, failed = [], 0
+    measured, truths, failed = [], [], 0
     for pose in test_poses:
         images = render_probe(true_rig, true_probe, pose, settings=settings, rng=rng)
         result, _ = track_frame(rig, images, probe)
         if not result:
             failed += 1
+            say(f"a test pose was not tracked: {result.status}: {result.reason}")
             continue
-        truth = pose[:3, :3] @ true_probe.tip_probe_mm + pose[:3, 3]
-        errors.append(np.linalg.norm(result.tip_world_mm - truth))
-    errors = np.array(errors)
-    rms = float(np.sqrt(np.mean(errors**2))) if errors.size else float("nan")
+        measured.append(result.tip_world_mm)
+        truths.append(pose[:3, :3] @ true_probe.tip_probe_mm + pose[:3, 3])
+    measured, truths = np.array(measured), np.array(truths)
     say("tracked the test poses")
+    # A calibrated rig's world is its own first camera as calibrated: a frame a few hundredths of a
+    # degree and micrometres from the true camera's (a principal-point error tilts it). Geometry, not
+    # the frame, is what a CMM measures: compare after the best rigid motion (no scale: a scale error
+    # stays in), and compare lengths between the test points, which need no frame at all.
+    absolute = np.linalg.norm(measured - truths, axis=1)
+    frame = fit_rigid(measured, truths)
+    aligned = np.linalg.norm(measured @ frame[:3, :3].T + frame[:3, 3] - truths, axis=1)
+    i, j = np.triu_indices(len(truths), 1)
+    length_err = (np.linalg.norm(measured[i] - measured[j], axis=1) - np.linalg.norm(truths[i] - truths[j], axis=1))
+    rms_abs = float(np.sqrt(np.mean(absolute**2)))
+    rms = float(np.sqrt(np.mean(aligned**2)))
+    rms_len = float(np.sqrt(np.mean(length_err**2)))
+    angle = np.degrees(np.arccos(np.clip((np.trace(frame[:3, :3]) - 1) / 2, -1, 1)))
 
     align = fit_rigid(probe.sphere_centres_probe_mm, true_probe.sphere_centres_probe_mm)
     layout_err = np.linalg.norm(probe.sphere_centres_probe_mm @ align[:3, :3].T + align[:3, 3]
@@ -124,10 +137,13 @@ def main(argv=None) -> int:
     tip_in_true_frame = align[:3, :3] @ tip_cal.tip_probe_mm + align[:3, 3]
     print(f"  tip calibration: rms_3d_mm {tip_cal.rms_3d_mm:.4f}, tip error (in the true probe frame) "
           f"{np.linalg.norm(tip_in_true_frame - true_probe.tip_probe_mm) * 1000:.2f} um")
-    print(f"  tip error in {len(errors)} new poses ({failed} failed): RMS {rms:.4f} mm, worst "
-          f"{errors.max() if errors.size else float('nan'):.4f} mm")
+    print(f"  {len(truths)} new poses ({failed} failed), tip error RMS sqrt(sum |e|^2 / n):")
+    print(f"    in the true camera's frame               {rms_abs:.4f} mm (worst {absolute.max():.4f})")
+    print(f"    after the best rigid motion of the frame {rms:.4f} mm (worst {aligned.max():.4f}); the frames "
+          f"differ by {angle * 3600:.1f} arcsec and {np.linalg.norm(frame[:3, 3]) * 1000:.1f} um")
+    print(f"    length between test points (all {len(i)} pairs) {rms_len:.4f} mm RMS, worst {np.abs(length_err).max():.4f}")
     ok = failed == 0 and rms <= LIMIT_MM
-    print(f"{'PASS' if ok else 'FAIL'}  whole-chain tip error RMS <= {LIMIT_MM} mm")
+    print(f"{'PASS' if ok else 'FAIL'}  whole-chain tip error RMS <= {LIMIT_MM} mm (after the rigid motion of the frame)")
     return 0 if ok else 1
 
 
