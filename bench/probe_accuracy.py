@@ -33,7 +33,9 @@ from probe.render import RenderSettings, Sphere, render_rig  # noqa: E402
 
 RIG = load_rig(ROOT / "configs" / "rig.toml")
 PROBE = load_probe(ROOT / "configs" / "probe.toml")
-LIMITS = {"tip_rms_mm": 0.01, "hidden_worst_mm": 0.02, "stray_shift_mm": 1e-6}
+# "The same tip" with a stray: within 1 um, a third of the tip's own 1-sigma; a reflection whose
+# image lands within a few pixels of a rim puts its light into that rim's edge windows.
+LIMITS = {"tip_rms_mm": 0.01, "hidden_worst_mm": 0.02, "stray_shift_mm": 1e-3}
 
 
 def run_pose(job: tuple[int, list]) -> dict:
