@@ -182,11 +182,13 @@ class Camera:
         jac[:, 1, 1] = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x + 2 * y * sy
         return jac
 
-    def undistort(self, xy_distorted: np.ndarray) -> np.ndarray:
+    def undistort(self, xy_distorted: np.ndarray, *, initial: np.ndarray | None = None) -> np.ndarray:
         """Distorted normalised (N, 2) to undistorted normalised (N, 2).
 
         Points where Newton's method does not converge (outside the domain where
-        the lens model is invertible) come back as NaN.
+        the lens model is invertible) come back as NaN. ``initial`` (N, 2) is an
+        optional first guess of the result (e.g. OpenCV's ``undistortPoints``):
+        Newton's method then needs fewer steps to the same root.
         """
         target = _as_points(xy_distorted, 2, "xy_distorted")
         if self._has_tilt:
@@ -194,7 +196,13 @@ class Camera:
             target = hom[:, :2] / hom[:, 2:3]
         if not np.any(self.dist[:12]):
             return target.copy()
-        xy = target.copy()
+        if initial is not None:
+            xy = _as_points(initial, 2, "initial").copy()
+            if xy.shape != target.shape:
+                raise ValueError(f"initial must have shape {target.shape}, got {xy.shape}")
+            xy[~np.isfinite(xy)] = target[~np.isfinite(xy)]
+        else:
+            xy = target.copy()
         active = np.ones(len(xy), dtype=bool)
         for _ in range(_NEWTON_MAX_ITER):
             idx = np.flatnonzero(active)
@@ -225,11 +233,11 @@ class Camera:
         xd = self.distort(xy)
         return np.column_stack([self.fx * xd[:, 0] + self.cx, self.fy * xd[:, 1] + self.cy])
 
-    def pixels_to_normalised(self, px: np.ndarray) -> np.ndarray:
-        """Distorted pixels (N, 2) to undistorted normalised (N, 2)."""
+    def pixels_to_normalised(self, px: np.ndarray, *, initial: np.ndarray | None = None) -> np.ndarray:
+        """Distorted pixels (N, 2) to undistorted normalised (N, 2); ``initial`` as in `undistort`."""
         px = _as_points(px, 2, "px")
         xd = np.column_stack([(px[:, 0] - self.cx) / self.fx, (px[:, 1] - self.cy) / self.fy])
-        return self.undistort(xd)
+        return self.undistort(xd, initial=initial)
 
     def project(self, points_world_mm: np.ndarray) -> np.ndarray:
         """World points (N, 3) mm to distorted pixels (N, 2)."""

@@ -15,6 +15,7 @@ COMMAND_MODULES = (
     "measure.cmd_track",
     "measure.cmd_paper",
     "measure.cmd_stage",
+    "measure.cmd_bench",
     "measure.cmd_verify",
     "measure.cmd_demo",
     "measure.cmd_session",

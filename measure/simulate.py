@@ -76,6 +76,39 @@ def all_visible(rig: Rig, probe: ProbeGeometry, world_from_probe: np.ndarray, *,
     return True
 
 
+def path_poses(n: int, rig: Rig, probe: ProbeGeometry, *, distance_mm: float = 450.0,
+               radii_mm: tuple[float, float] = (20.0, 12.0), tilt_deg: float = 25.0, wobble_deg: float = 6.0,
+               margin_px: float = 60.0) -> np.ndarray:
+    """``n`` poses (n, 4, 4) evenly along one lap of a closed path, so that the sequence repeats smoothly.
+
+    The probe faces the rig with its body on an ellipse (semi-axes ``radii_mm``, x and y) about the
+    point where the first two cameras' axes come closest, moved along their mean axis to
+    ``distance_mm`` from the first camera; its tilt swings by ``wobble_deg`` about ``tilt_deg`` while
+    the tilt's direction turns through a quarter turn and back, and it spins a little.
+    Raises ValueError when a pose leaves a camera's image (``margin_px`` from the border).
+    """
+    a, b = rig.cameras[0], rig.cameras[1]
+    axis_a, axis_b = a.rotation[2], b.rotation[2]
+    o_a, o_b = a.centre_world_mm, b.centre_world_mm
+    # Closest points of the two optical axes, then along their mean axis to the distance asked for.
+    w = o_a - o_b
+    m = np.array([[axis_a @ axis_a, -axis_a @ axis_b], [axis_a @ axis_b, -axis_b @ axis_b]])
+    s, t = np.linalg.lstsq(m, -np.array([axis_a @ w, axis_b @ w]), rcond=None)[0]
+    cross = 0.5 * (o_a + s * axis_a + o_b + t * axis_b)
+    mean_axis = (axis_a + axis_b) / np.linalg.norm(axis_a + axis_b)
+    centre = cross + mean_axis * (distance_mm - np.linalg.norm(cross - o_a))
+    out = []
+    for k in range(n):
+        phase = 2 * np.pi * k / n
+        position = centre + np.array([radii_mm[0] * np.cos(phase), radii_mm[1] * np.sin(phase), 0.0])
+        pose = facing_pose(position, np.radians(tilt_deg + wobble_deg * np.sin(2 * phase)),
+                           np.radians(30.0 + 45.0 * np.sin(phase)), np.radians(10.0 * np.cos(phase)))
+        if not all_visible(rig, probe, pose, margin_px=margin_px):
+            raise ValueError(f"pose {k} of the path leaves a camera's image; try another distance_mm")
+        out.append(pose)
+    return np.array(out)
+
+
 def pivot_poses(n: int, probe: ProbeGeometry, pivot_world_mm: np.ndarray, *, rng: np.random.Generator,
                 max_tilt_deg: float = 35.0) -> np.ndarray:
     """Poses (n, 4, 4) that keep the tip on ``pivot_world_mm`` while the probe swings about it."""

@@ -16,10 +16,13 @@ the centre's image is the axis' image, not the centre of the rim's ellipse
 
       r_i = \\angle(\\hat u_i, \\hat a) - \\theta,
 
-  seeded by RANSAC on 3-ray samples (three unit rays fix the plane
-  ``a . u = cos(theta)``), refined by iteratively reweighted least squares
-  with Tukey's biweight, then plain least squares on the inliers; it gives the
-  centre image point, the half-angle, their covariance and the inliers.
+  started from the plane through all ray tips when it fits most of them, else
+  from a predicted cone (a tracker's), else from RANSAC on 3-ray samples
+  (three unit rays fix the plane ``a . u = cos(theta)``); refined by
+  iteratively reweighted least squares with Tukey's biweight run to its fixed
+  point (the same from any of these starts), then plain least squares on the
+  inliers; it gives the centre image point, the half-angle, their covariance
+  and the inliers.
 
 References
 ----------
@@ -115,16 +118,29 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two 3-vectors (np.cross costs more than the arithmetic)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _sin_cos(axis: np.ndarray, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|u| sin and |u| cos of the angles between a unit axis and rays u (N, 3); the sine from the
+    rays' components across the axis, so that it stays precise near zero."""
+    cos = rays @ axis
+    across = rays - cos[:, None] * axis
+    return np.sqrt(np.einsum("ij,ij->i", across, across)), cos
+
+
 def _angles(axis: np.ndarray, rays: np.ndarray) -> np.ndarray:
-    """Angles (N,) between a unit axis and unit rays (N, 3), precise near zero."""
-    cross = np.linalg.norm(np.cross(rays, axis), axis=1)
-    return np.arctan2(cross, rays @ axis)
+    """Angles (N,) between a unit axis and rays (N, 3), precise near zero."""
+    return np.arctan2(*_sin_cos(axis, rays))
 
 
 def _basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     helper = np.array([1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.array([0, 1.0, 0])
-    e1 = _unit(np.cross(axis, helper))
-    return e1, np.cross(axis, e1)
+    e1 = _cross(axis, helper)
+    e1 /= np.sqrt(e1 @ e1)
+    return e1, _cross(axis, e1)
 
 
 def _result(method: str, camera: Camera, axis: np.ndarray, half_angle: float, rays: np.ndarray,
@@ -266,31 +282,103 @@ def _plane_fit(rays: np.ndarray) -> tuple[np.ndarray, float, float]:
     return n, float(n @ mean), float(sv[1] / sv[0]) if sv[0] > 0 else 0.0
 
 
-def _gauss_newton(rays: np.ndarray, axis: np.ndarray, half: float, weights: np.ndarray,
+def _gauss_newton(rays: np.ndarray, axis: np.ndarray, half: float, weights: np.ndarray | None = None,
                   iterations: int = 20) -> tuple[np.ndarray, float, np.ndarray]:
-    """Weighted least squares of angular residuals over (axis on the sphere, half-angle)."""
+    """(Weighted) least squares of angular residuals over (axis on the sphere, half-angle), unit rays."""
     jtj = np.eye(3)
+    jac = np.empty((len(rays), 3))
+    jac[:, 2] = -1.0
     for _ in range(iterations):
         e1, e2 = _basis(axis)
-        ang = _angles(axis, rays)
-        r = ang - half
-        s = np.sin(ang)
-        s = np.where(s > 1e-12, s, 1e-12)
+        sin, cos = _sin_cos(axis, rays)
+        r = np.arctan2(sin, cos) - half
         # d(angle)/d(axis + alpha e) = -(u . e) / sin(angle)
-        jac = np.column_stack([-(rays @ e1) / s, -(rays @ e2) / s, -np.ones(len(rays))])
-        jw = jac * weights[:, None]
+        np.divide(rays @ np.column_stack([e1, e2]), -np.maximum(sin, 1e-12)[:, None], out=jac[:, :2])
+        jw = jac if weights is None else jac * weights[:, None]
         jtj = jw.T @ jac
-        step = np.linalg.solve(jtj, -jw.T @ r)
-        axis = _unit(axis + step[0] * e1 + step[1] * e2)
+        step = np.linalg.solve(jtj, -(r @ jw))
+        axis = axis + step[0] * e1 + step[1] * e2
+        axis /= np.sqrt(axis @ axis)
         half += step[2]
         if np.max(np.abs(step)) < 1e-15:
             break
     return axis, half, jtj
 
 
+def _tukey_weights(r_px: np.ndarray, consensus: np.ndarray, inlier_floor_px: float) -> np.ndarray:
+    """Tukey biweights of residuals, with the scale from the robust sigma of the current consensus."""
+    sigma = max(1.4826 * _median(np.abs(r_px[consensus])), 1e-4)
+    w = r_px * (1.0 / max(4.685 * sigma, inlier_floor_px))
+    np.square(w, out=w)
+    np.subtract(1.0, w, out=w)
+    np.maximum(w, 0.0, out=w)
+    return np.square(w, out=w)
+
+
+def _median(values: np.ndarray) -> float:
+    n = values.size
+    part = np.partition(values, [(n - 1) // 2, n // 2])
+    return 0.5 * (float(part[(n - 1) // 2]) + float(part[n // 2]))
+
+
+def _irls(rays: np.ndarray, consensus: np.ndarray, focal_px: float,
+          inlier_floor_px: float) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Tukey-weighted cone fit from a consensus set, iterated to its fixed point; returns axis,
+    half-angle and the final consensus (the weights' support).
+
+    The cone is the plane ``q . u = 1`` through the unit-ray tips (``q = a / cos(theta)``), so each
+    weighted step is a 3x3 linear solve; its residual ``q . u - 1`` is the angular one times
+    ``-tan(theta)`` to first order, which sets the weights. The end point depends only on the rays
+    and the basin it starts in, not on the start: iteration stops when the weights' support stays
+    the same and no residual moves by more than `_IRLS_TOL_PX` (a support still changing after half
+    the iterations stays frozen for the scale, so a point hovering at the edge of the support cannot
+    make the result depend on the iteration count).
+    """
+    inside = rays[consensus]
+    q = np.linalg.solve(inside.T @ inside, inside.sum(axis=0))
+    # In a frame whose z is near the axis the 3x3 systems are near diagonal, so the fixed point is
+    # found to rounding rather than to the ~1e-12 of the raw normal equations.
+    e1, e2 = _basis(_unit(q))
+    rotation = np.array([e1, e2, _unit(q)])
+    local = rays @ rotation.T
+    q = rotation @ q
+    # [u | 1] so that one product gives both sides of the weighted normal equations.
+    extended = np.hstack([local, np.ones((len(local), 1))])
+    across = float(np.sqrt(np.max(local[:, 0] ** 2 + local[:, 1] ** 2)))
+    for it in range(_IRLS_ITERATIONS):
+        px_per_unit = focal_px / np.sqrt(max(q @ q - 1.0, 1e-30))
+        r_px = (local @ q - 1.0) * -px_per_unit
+        w = _tukey_weights(r_px, consensus, inlier_floor_px)
+        support = w > 0
+        if np.count_nonzero(support) < MIN_EDGE_POINTS:
+            return None
+        normal = (local.T * w) @ extended
+        q_new = np.linalg.solve(normal[:, :3], normal[:, 3])
+        # |u . dq| <= |u_xy| |dq_xy| + |dq_z|: a bound on how far any residual moved, px.
+        dq = q_new - q
+        moved_px = (across * float(np.hypot(dq[0], dq[1])) + abs(float(dq[2]))) * px_per_unit
+        q = q_new
+        frozen = it >= _IRLS_ITERATIONS // 2
+        if (frozen or np.array_equal(support, consensus)) and moved_px <= _IRLS_TOL_PX:
+            break
+        if not frozen:
+            consensus = support
+    norm = np.linalg.norm(q)
+    if not norm > 1.0:
+        return None
+    return rotation.T @ q / norm, float(np.arccos(1.0 / norm)), consensus
+
+
+_IRLS_ITERATIONS = 60
+# Far below any inlier tolerance, far above the rounding floor of the iteration (~1e-8 px).
+_IRLS_TOL_PX = 1e-7
+# A start other than RANSAC's is taken when this share of the rays lies within ``outlier_px`` of it.
+START_CONSENSUS_FRACTION = 0.8
+
+
 def fit_cone_robust(camera: Camera, rays: np.ndarray, *, rng: np.random.Generator | None = None,
                     ransac_iterations: int = 200, inlier_floor_px: float = 0.08,
-                    outlier_px: float = 1.0) -> CentreFit | FitFailure:
+                    outlier_px: float = 1.0, seed: tuple[np.ndarray, float] | None = None) -> CentreFit | FitFailure:
     """The ``best`` method: RANSAC-seeded, Tukey-reweighted geometric cone fit.
 
     Parameters
@@ -308,21 +396,72 @@ def fit_cone_robust(camera: Camera, rays: np.ndarray, *, rng: np.random.Generato
         Least inlier tolerance, pixels (the tolerance is 3.5 robust sigmas above it).
     outlier_px : float
         Tolerance of the RANSAC consensus, pixels.
+    seed : (ndarray (3,), float), optional
+        A predicted cone (unit axis, camera frame; half-angle, rad), e.g. from a
+        tracked pose.
+
+    Notes
+    -----
+    The reweighting starts from the plane fitted to all ray tips when at least
+    `START_CONSENSUS_FRACTION` of the rays lie within ``outlier_px`` of it (a
+    clean rim), else from ``seed`` on the same condition, else from RANSAC; it
+    then runs to its fixed point, which is the same from any of these starts.
     """
     n = len(rays)
     if n < MIN_EDGE_POINTS:
         return FitFailure("best", f"too few edge points ({n} < {MIN_EDGE_POINTS})")
-    rng = rng if rng is not None else np.random.default_rng(0)
     f = camera.focal_px
+    tol2 = outlier_px**2
     n0, d0, cond = _plane_fit(rays)
     if cond < 1e-3:
         return FitFailure("best", "edge points lie on a line: no cone through them")
+    # Starts for the reweighting, cheapest first: the plane through all ray tips (enough for a
+    # clean rim), a predicted cone, then RANSAC. Each must agree with most rays to be taken.
+    starts = [(n0, float(np.arccos(np.clip(d0, -1, 1))))]
+    if seed is not None:
+        starts.append((_unit(np.asarray(seed[0], dtype=np.float64)), float(seed[1])))
+    start = None
+    for axis, half in starts:
+        if half < MAX_HALF_ANGLE_RAD:
+            consensus = (_angles(axis, rays) - half) ** 2 * f * f < tol2
+            if np.count_nonzero(consensus) >= START_CONSENSUS_FRACTION * n:
+                start = axis, half, consensus
+                break
+    if start is None:
+        rng = rng if rng is not None else np.random.default_rng(0)
+        start = _ransac(rays, n0, d0, f, tol2, rng, ransac_iterations)
+        if start is None:
+            return FitFailure("best", "no plausible cone through the edge points")
+    axis, half, consensus = start
+    if np.count_nonzero(consensus) < MIN_EDGE_POINTS:
+        return FitFailure("best", "no consistent rim among the edge points")
+    robust = _irls(rays, consensus, f, inlier_floor_px)
+    if robust is None:
+        return FitFailure("best", "too few edge points agree on one rim")
+    axis, half, consensus = robust
+    # Least squares on the inliers, with the exact angular residuals.
+    r_px = (_angles(axis, rays) - half) * f
+    sigma = max(1.4826 * _median(np.abs(r_px[consensus])), 1e-4)
+    inliers = np.abs(r_px) < max(3.5 * sigma, inlier_floor_px)
+    if np.count_nonzero(inliers) < MIN_EDGE_POINTS:
+        return FitFailure("best", "too few edge points agree on one rim")
+    axis, half, jtj = _gauss_newton(rays[inliers], axis, half)
+    resid = _angles(axis, rays[inliers]) - half
+    dof = max(np.count_nonzero(inliers) - 3, 1)
+    cov = np.linalg.inv(jtj) * float(resid @ resid) / dof
+    return _result("best", camera, axis, half, rays, inliers, cov)
+
+
+def _ransac(rays: np.ndarray, n0: np.ndarray, d0: float, f: float, tol2: float, rng: np.random.Generator,
+            iterations: int) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Best cone by truncated squared residual over the plane fit of all rays and 3-ray samples;
+    returns axis, half-angle and the rays within tolerance of it."""
+    n = len(rays)
     best_axis, best_half = n0, float(np.arccos(np.clip(d0, -1, 1)))
-    tol2 = outlier_px**2
     best_score = (np.sum(np.minimum((_angles(best_axis, rays) - best_half) ** 2 * f * f, tol2))
                   if best_half < MAX_HALF_ANGLE_RAD else np.inf)
     # All samples at once: the plane through three unit rays has normal (u_j - u_i) x (u_k - u_i).
-    idx = rng.integers(0, n, size=(ransac_iterations, 3))
+    idx = rng.integers(0, n, size=(iterations, 3))
     idx = idx[(idx[:, 0] != idx[:, 1]) & (idx[:, 1] != idx[:, 2]) & (idx[:, 0] != idx[:, 2])]
     normals = np.cross(rays[idx[:, 1]] - rays[idx[:, 0]], rays[idx[:, 2]] - rays[idx[:, 0]])
     norms = np.linalg.norm(normals, axis=1)
@@ -330,52 +469,32 @@ def fit_cone_robust(camera: Camera, rays: np.ndarray, *, rng: np.random.Generato
     normals = normals[good] / norms[good, None]
     d = np.einsum("ij,ij->i", normals, rays[idx[good, 0]])
     normals *= np.where(d < 0, -1.0, 1.0)[:, None]
-    halves = np.arccos(np.clip(np.abs(d), -1, 1))
+    d = np.abs(d)
+    halves = np.arccos(np.clip(d, -1, 1))
     # Only cones a sphere can make: straight edges (occluders) give half-angles near 90 deg.
     plausible = halves < MAX_HALF_ANGLE_RAD
-    normals, halves = normals[plausible], halves[plausible]
+    normals, halves, d = normals[plausible], halves[plausible], d[plausible]
     if len(normals):
-        r2 = (np.arccos(np.clip(rays @ normals.T, -1, 1)) - halves[None, :]) ** 2 * f * f
-        scores = np.sum(np.minimum(r2, tol2), axis=0)
+        # Angular residuals to first order, (cos(theta) - u . a) / sin(theta): no arccos per ray and sample.
+        r = (d[None, :] - rays @ normals.T) * (f / np.sin(halves))[None, :]
+        scores = np.sum(np.minimum(r * r, tol2), axis=0)
         k = int(np.argmin(scores))
         if scores[k] < best_score:
             best_axis, best_half, best_score = normals[k], float(halves[k]), scores[k]
     if not np.isfinite(best_score):
-        return FitFailure("best", "no plausible cone through the edge points")
-    axis, half = best_axis, best_half
-    consensus = (_angles(axis, rays) - half) ** 2 * f * f < tol2
-    if np.count_nonzero(consensus) < MIN_EDGE_POINTS:
-        return FitFailure("best", "no consistent rim among the edge points")
-    axis, half, _ = _gauss_newton(rays[consensus], axis, half, np.ones(np.count_nonzero(consensus)))
-    # Tukey biweight IRLS with a robust scale, then least squares on the inliers.
-    for _ in range(10):
-        r_px = (_angles(axis, rays) - half) * f
-        sigma = max(1.4826 * np.median(np.abs(r_px[consensus])), 1e-4)
-        c = max(4.685 * sigma, inlier_floor_px)
-        u = r_px / c
-        w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
-        if np.count_nonzero(w) < MIN_EDGE_POINTS:
-            break
-        axis, half, _ = _gauss_newton(rays, axis, half, w, iterations=5)
-        consensus = w > 0
-    r_px = (_angles(axis, rays) - half) * f
-    sigma = max(1.4826 * np.median(np.abs(r_px[consensus])), 1e-4)
-    inliers = np.abs(r_px) < max(3.5 * sigma, inlier_floor_px)
-    if np.count_nonzero(inliers) < MIN_EDGE_POINTS:
-        return FitFailure("best", "too few edge points agree on one rim")
-    axis, half, jtj = _gauss_newton(rays[inliers], axis, half, np.ones(np.count_nonzero(inliers)))
-    resid = _angles(axis, rays[inliers]) - half
-    dof = max(np.count_nonzero(inliers) - 3, 1)
-    cov = np.linalg.inv(jtj) * float(resid @ resid) / dof
-    return _result("best", camera, axis, half, rays, inliers, cov)
+        return None
+    consensus = (_angles(best_axis, rays) - best_half) ** 2 * f * f < tol2
+    return best_axis, best_half, consensus
 
 
 def fit_centre(camera: Camera, rays: np.ndarray, *, method: Method = "best",
-               rng: np.random.Generator | None = None) -> CentreFit | FitFailure:
+               rng: np.random.Generator | None = None,
+               seed: tuple[np.ndarray, float] | None = None) -> CentreFit | FitFailure:
     """Fit the centre image of one sphere from the unit rays (N, 3) through its rim.
 
     ``ellipse`` returns its centre as a `CentreFit` whose axis is the ray
-    through the ellipse's centre and whose half-angle is NaN.
+    through the ellipse's centre and whose half-angle is NaN. ``seed`` (a
+    predicted cone) is used by ``best`` only, see `fit_cone_robust`.
     """
     rays = np.asarray(rays, dtype=np.float64)
     if rays.ndim != 2 or rays.shape[1] != 3:
@@ -390,14 +509,14 @@ def fit_centre(camera: Camera, rays: np.ndarray, *, method: Method = "best",
     sv = np.linalg.svd(xy - xy.mean(axis=0), compute_uv=False)
     if not sv[1] > MIN_SPREAD_RATIO * sv[0]:
         return FitFailure(method, "edge points lie on a line: no rim through them")
-    fit = _fit(camera, rays, method, rng)
+    fit = _fit(camera, rays, method, rng, seed)
     if fit and method != "ellipse" and not (0 < fit.half_angle_rad < MAX_HALF_ANGLE_RAD and fit.axis_cam[2] > 0):
         return FitFailure(method, f"no plausible cone through the edge points (half-angle "
                                   f"{np.degrees(fit.half_angle_rad):.1f} deg)")
     return fit
 
 
-def _fit(camera: Camera, rays: np.ndarray, method: str, rng) -> CentreFit | FitFailure:
+def _fit(camera: Camera, rays: np.ndarray, method: str, rng, seed) -> CentreFit | FitFailure:
     if method == "ellipse":
         centre = ellipse_centre_px(camera, rays)
         if centre is None:
@@ -411,5 +530,5 @@ def _fit(camera: Camera, rays: np.ndarray, method: str, rng) -> CentreFit | FitF
     if method == "cone-nonlinear":
         return fit_cone_nonlinear(camera, rays)
     if method == "best":
-        return fit_cone_robust(camera, rays, rng=rng)
+        return fit_cone_robust(camera, rays, rng=rng, seed=seed)
     raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")

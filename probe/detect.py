@@ -1,9 +1,13 @@
 """Finding sphere images: bright or dark blobs of plausible size and roundness.
 
-The search runs on a decimated copy of the image (area averaging), so that no
-full-resolution pass touches the whole frame; each candidate is then checked
-at full resolution inside its own region of interest, where the local levels
-inside and outside the sphere set the threshold.
+The search runs on a decimated copy of the image (area averaging, straight
+from the camera's integer pixels), so that no full-resolution pass touches the
+whole frame; each candidate region is then handed to `blob_in_box`, which
+works at full resolution inside the region only: the local levels inside and
+outside the sphere set the threshold, and the region is re-drawn around the
+silhouette it found until it settles. The settled blob depends on the sphere,
+not on where the search started, so a tracker that starts from a predicted
+region gets exactly the blob a full search gets.
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 Polarity = Literal["bright", "dark", "auto"]
+# Passes of `blob_in_box` before a region that keeps moving is given up.
+MAX_BOX_PASSES = 12
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,14 +45,63 @@ class Blob:
     touches_border: bool
 
 
+class Workspace:
+    """Arrays reused from frame to frame (the decimated image and its halvings), by name."""
+
+    def __init__(self) -> None:
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+        arr = self._arrays.get(name)
+        if arr is None or arr.shape != shape or arr.dtype != dtype:
+            arr = self._arrays[name] = np.empty(shape, dtype=dtype)
+        return arr
+
+
 def _decimation(min_radius_px: float) -> int:
-    # Keep the smallest sphere at least about 3 px in radius after decimation.
-    return int(np.clip(np.floor(min_radius_px / 3.0), 1, 8))
+    # Keep the smallest sphere at least about 3 px in radius after decimation; powers of two
+    # so that the decimation is a chain of 2x2 averages (OpenCV's fastest area resize).
+    return int(2 ** np.clip(np.floor(np.log2(max(min_radius_px / 3.0, 1.0))), 0, 3))
+
+
+def decimate(image: np.ndarray, factor: int, workspace: Workspace | None = None) -> np.ndarray:
+    """Area-averaged image, ``factor`` (1, 2, 4 or 8) times smaller, in the image's own dtype."""
+    workspace = workspace or Workspace()
+    out = image
+    step = 1
+    while step < factor:
+        h, w = out.shape[0] // 2, out.shape[1] // 2
+        dst = workspace.get(f"half{step}", (h, w), image.dtype)
+        out = cv2.resize(out[: 2 * h, : 2 * w], (w, h), dst=dst, interpolation=cv2.INTER_AREA)
+        step *= 2
+    return out
+
+
+def _median_of_histogram(values: np.ndarray, counts: np.ndarray) -> float:
+    """np.median of the sample whose sorted distinct values are ``values`` with ``counts``."""
+    cum = np.cumsum(counts)
+    n = int(cum[-1])
+    lo = values[np.searchsorted(cum, (n - 1) // 2, side="right")]
+    hi = values[np.searchsorted(cum, n // 2, side="right")]
+    return 0.5 * (float(lo) + float(hi))
+
+
+def background_and_noise(small: np.ndarray) -> tuple[float, float]:
+    """Median and MAD-sigma of an integer image, from its histogram (no sort of the pixels)."""
+    bins = 256 if small.dtype == np.uint8 else 65536
+    hist = cv2.calcHist([small], [0], None, [bins], [0, bins]).ravel()
+    values = np.flatnonzero(hist)
+    counts = hist[values]
+    bg = _median_of_histogram(values, counts)
+    dist = np.abs(values - bg)
+    order = np.argsort(dist, kind="stable")
+    mad = _median_of_histogram(dist[order], counts[order])
+    return bg, 1.4826 * mad + 1e-6
 
 
 def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px: float = 8.0,
                max_radius_px: float | None = None, min_solidity: float = 0.75,
-               min_axis_ratio: float = 0.4) -> list[Blob]:
+               min_axis_ratio: float = 0.4, workspace: Workspace | None = None) -> list[Blob]:
     """Find sphere images in a grey image.
 
     Parameters
@@ -63,6 +118,8 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
         image make one blob of solidity down to about 0.8: the locator fits both.
     min_axis_ratio : float
         Least minor / major axis of the silhouette (two touching spheres: 0.5).
+    workspace : Workspace, optional
+        Buffers to reuse for the decimated image (a tracker keeps one per camera).
 
     Returns
     -------
@@ -71,82 +128,214 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
     """
     if image.ndim != 2:
         raise ValueError(f"image must be 2-D grey, got shape {image.shape}")
+    if image.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"image must be uint8 or uint16, got {image.dtype}")
     height, width = image.shape
     full_scale = 255.0 if image.dtype == np.uint8 else 65535.0
     max_radius_px = max_radius_px or 0.5 * min(height, width)
     factor = _decimation(min_radius_px)
-    small = cv2.resize(image.astype(np.float32), (width // factor, height // factor),
-                       interpolation=cv2.INTER_AREA) if factor > 1 else image.astype(np.float32)
-    bg = float(np.median(small))
-    noise = 1.4826 * float(np.median(np.abs(small - bg))) + 1e-6
+    small = decimate(image, factor, workspace)
+    bg, noise = background_and_noise(small)
     polarities = ("bright", "dark") if polarity == "auto" else (polarity,)
-    blobs: list[Blob] = []
+    found: dict[tuple, Blob] = {}
     min_area = 0.4 * np.pi * (min_radius_px / factor) ** 2
+    full_min_area = 0.4 * np.pi * min_radius_px ** 2
     max_area = 1.2 * np.pi * (max_radius_px / factor) ** 2
     step = max(6.0 * noise, 0.04 * full_scale)
     for pol in polarities:
         sign = 1.0 if pol == "bright" else -1.0
-        # Work on "brightness above background" so both polarities share one path.
-        lifted = sign * (small - bg)
 
-        def search(x0: int, y0: int, x1: int, y1: int, level: float, depth: int) -> list[Blob]:
-            """Blobs in a box at a level; each component is first split at half its own height,
-            so a sphere merged with dimmer clutter (an occluder, a reflection) comes out alone."""
-            found: list[Blob] = []
-            sub = lifted[y0:y1, x0:x1]
-            count, labels, stats, _ = cv2.connectedComponentsWithStats((sub > level).astype(np.uint8), connectivity=8)
-            for label in range(1, count):
-                x, y, w, h, area = stats[label]
+        def above(sub: np.ndarray, level: float) -> np.ndarray:
+            """Pixels whose brightness above background (by polarity) exceeds ``level``; integer
+            pixels compare against the rounded threshold exactly."""
+            if pol == "bright":
+                return cv2.threshold(sub, np.floor(bg + level), 1, cv2.THRESH_BINARY)[1].astype(np.uint8, copy=False)
+            return cv2.threshold(sub, np.ceil(bg - level) - 1, 1, cv2.THRESH_BINARY_INV)[1].astype(np.uint8, copy=False)
+
+        def search(x0: int, y0: int, x1: int, y1: int, level: float, depth: int) -> list[tuple]:
+            """Candidate blobs in a box at a level; each region (an outer contour) is first split at half
+            its own height, so a sphere merged with dimmer clutter (an occluder, a reflection) comes
+            out alone."""
+            boxes: list[tuple] = []
+            binary = above(small[y0:y1, x0:x1], level)
+            # Outer contours find the regions far faster than a labelling of the whole image.
+            contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            for contour in contours:
+                x, y, w, h = cv2.boundingRect(contour)
+                region = binary[y:y + h, x:x + w]
+                area = cv2.countNonZero(region)
                 if area < min_area:
                     continue
-                inner: list[Blob] = []
+                inner: list[tuple] = []
                 if depth < 3:
-                    values = sub[y:y + h, x:x + w][labels[y:y + h, x:x + w] == label]
+                    values = sign * (small[y0 + y:y0 + y + h, x0 + x:x0 + x + w][region > 0] - bg)
                     higher = 0.5 * float(np.percentile(values, 95))
                     if higher > level + step:
                         inner = search(x0 + x, y0 + y, x0 + x + w, y0 + y + h, higher, depth + 1)
-                        # The split only counts if it removed a real part of the component.
-                        split_area = sum(np.pi * (b.radius_px / factor) ** 2 for b in inner)
+                        # The split only counts if it removed a real part of the region.
+                        split_area = sum(np.pi * (r / factor) ** 2 for _, r in inner)
                         if inner and split_area > 0.7 * area:
                             inner = []
                 if inner:
-                    found += inner
+                    boxes += inner
                     continue
                 if area <= max_area:
                     cx, cy = x0 + x, y0 + y
                     margin = int(0.25 * max(w, h) * factor) + 12
                     box = (max(cx * factor - margin, 0), max(cy * factor - margin, 0),
                            min((cx + w) * factor + margin, width), min((cy + h) * factor + margin, height))
-                    blob = _check(image, box, pol, min_radius_px, max_radius_px, min_solidity, min_axis_ratio)
-                    if blob is not None:
-                        found.append(blob)
-            return found
+                    # Every silhouette of sphere size in the region, each settled on its own: spheres that
+                    # touch at the decimated scale are apart at full resolution.
+                    shapes = _silhouettes(image, box, pol)
+                    for contour in (shapes[2] if shapes else ()):
+                        if cv2.contourArea(contour) < full_min_area:
+                            continue
+                        x, y, w, h = cv2.boundingRect(contour)
+                        start = box_around((x + box[0], y + box[1], w, h), width, height)
+                        blob = blob_in_box(image, start, pol, min_radius_px=min_radius_px, max_radius_px=max_radius_px,
+                                           min_solidity=min_solidity, min_axis_ratio=min_axis_ratio)
+                        if blob is not None:
+                            boxes.append((blob, blob.radius_px))
+            return boxes
 
-        blobs += search(0, 0, lifted.shape[1], lifted.shape[0], step, 0)
-    blobs.sort(key=lambda b: (b.centre_px[1], b.centre_px[0]))
-    return blobs
+        for blob, _ in search(0, 0, small.shape[1], small.shape[0], step, 0):
+            # Two search regions that settle on the same silhouette are one blob.
+            found.setdefault((blob.box, blob.polarity), blob)
+    return sorted(found.values(), key=lambda b: (b.centre_px[1], b.centre_px[0]))
 
 
-def _check(image: np.ndarray, box, polarity, min_radius_px, max_radius_px, min_solidity,
-           min_axis_ratio) -> Blob | None:
+def box_around(bbox: tuple[int, int, int, int], width: int, height: int) -> tuple[int, int, int, int]:
+    """The region `blob_in_box` keeps around a silhouette's bounding box ``(x, y, w, h)``, clipped."""
+    x, y, w, h = bbox
+    margin = int(0.15 * max(w, h)) + 10
+    return (max(x - margin, 0), max(y - margin, 0), min(x + w + margin, width), min(y + h + margin, height))
+
+
+def _levels(roi: np.ndarray, polarity: str) -> tuple[float, float] | None:
+    """Outside level (median of the region's border) and inside level (the 90th percentile, or 10th
+    for dark spheres, of the pixels beyond it), both as np.median and np.percentile give them."""
+    border = np.concatenate([roi[0], roi[-1], roi[1:-1, 0], roi[1:-1, -1]])
+    n = border.size
+    part = np.partition(border, [(n - 1) // 2, n // 2])
+    outside = 0.5 * (float(part[(n - 1) // 2]) + float(part[n // 2]))
+    bins = 256 if roi.dtype == np.uint8 else 65536
+    hist = cv2.calcHist([roi], [0], None, [bins], [0, bins]).ravel()
+    values = np.flatnonzero(hist)
+    counts = hist[values]
+    keep = values > outside if polarity == "bright" else values < outside
+    values, counts = values[keep], counts[keep]
+    if values.size == 0:
+        return None
+    cum = np.cumsum(counts)
+    q = 0.9 if polarity == "bright" else 0.1
+    pos = q * (cum[-1] - 1)
+    lo, hi = values[np.searchsorted(cum, [np.floor(pos), np.ceil(pos)], side="right")]
+    return outside, float(lo + (pos - np.floor(pos)) * (hi - lo))
+
+
+def _silhouettes(image: np.ndarray, box: tuple[int, int, int, int], polarity: str):
+    """The region's levels and the outer contours of its pixels beyond the mid-level (region
+    coordinates): (outside, inside, contours), or None when nothing is beyond the outside level."""
     c0, r0, c1, r1 = box
-    roi = image[r0:r1, c0:c1].astype(np.float32)
-    border = np.concatenate([roi[0], roi[-1], roi[:, 0], roi[:, -1]])
-    outside = float(np.median(border))
-    inner = roi[roi > outside] if polarity == "bright" else roi[roi < outside]
-    if inner.size == 0:
+    roi = image[r0:r1, c0:c1]
+    levels = _levels(roi, polarity)
+    if levels is None:
         return None
-    inside = float(np.percentile(inner, 90 if polarity == "bright" else 10))
+    outside, inside = levels
     threshold = 0.5 * (inside + outside)
-    mask = (roi > threshold) if polarity == "bright" else (roi < threshold)
-    mask = mask.astype(np.uint8)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    if count < 2:
+    # Integer pixels: v > t  <=>  v > floor(t), and v < t  <=>  v <= ceil(t) - 1.
+    if polarity == "bright":
+        binary = cv2.threshold(roi, np.floor(threshold), 1, cv2.THRESH_BINARY)[1]
+    else:
+        binary = cv2.threshold(roi, np.ceil(threshold) - 1, 1, cv2.THRESH_BINARY_INV)[1]
+    contours, _ = cv2.findContours(binary.astype(np.uint8, copy=False), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return outside, inside, contours
+
+
+def _settle_pass(image: np.ndarray, box: tuple[int, int, int, int], polarity: str, target: np.ndarray | None):
+    """One pass of `blob_in_box`: the silhouette nearest ``target`` (default: the region's centre) and
+    the region re-drawn around it; (outside, inside, contour, bounding rect, new region) or None."""
+    height, width = image.shape
+    c0, r0, c1, r1 = box
+    if c1 - c0 < 3 or r1 - r0 < 3:
         return None
-    label = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    mask = (labels == label).astype(np.uint8)
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    contour = max(contours, key=cv2.contourArea)
+    shapes = _silhouettes(image, box, polarity)
+    if shapes is None or not shapes[2]:
+        return None
+    outside, inside, contours = shapes
+    aim = np.array([0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1)]) if target is None else target
+    rects = [cv2.boundingRect(c) for c in contours]
+
+    def distance(i: int) -> tuple[float, int]:
+        """From the aim to a silhouette's box centre (ties to the larger one)."""
+        x, y, w, h = rects[i]
+        return float(np.hypot(c0 + x + 0.5 * (w - 1) - aim[0], r0 + y + 0.5 * (h - 1) - aim[1])), -w * h
+
+    pick = min(range(len(contours)), key=distance)
+    x, y, w, h = rects[pick]
+    if x == 0 or y == 0 or x + w == c1 - c0 or y + h == r1 - r0:
+        # Cut by the region: reach well past it (a settled region never cuts its silhouette).
+        settled = box_around((x + c0 - w // 2, y + r0 - h // 2, 2 * w, 2 * h), width, height)
+    else:
+        settled = box_around((x + c0, y + r0, w, h), width, height)
+    return outside, inside, contours[pick], rects[pick], settled
+
+
+def blob_in_box(image: np.ndarray, box: tuple[int, int, int, int], polarity: Literal["bright", "dark"], *,
+                min_radius_px: float = 8.0, max_radius_px: float | None = None, min_solidity: float = 0.75,
+                min_axis_ratio: float = 0.4, near_px: np.ndarray | None = None) -> Blob | None:
+    """The sphere image in a region of an image, or None.
+
+    Thresholds the region half-way between its outside level (the median of
+    its border) and inside level, keeps the silhouette (outer contour) nearest
+    the region's centre, and re-draws the region around it (`box_around`) until
+    the region stays put (or, when the levels flip between regions a pixel
+    apart, at the least region of that cycle); then checks size, solidity and
+    roundness. A settled region is centred on its silhouette, so it settles
+    there from any start that first picks that silhouette.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W), uint8 or uint16
+        The whole camera image.
+    box : tuple of int
+        ``(c0, r0, c1, r1)``, full-resolution pixels, ends exclusive: where to start.
+    polarity : {"bright", "dark"}
+    min_radius_px, max_radius_px, min_solidity, min_axis_ratio
+        As in `find_blobs`.
+    near_px : ndarray, shape (2,), optional
+        Where the sphere is expected (e.g. predicted by a tracker): the first pass
+        picks the silhouette nearest this point rather than the region's centre.
+    """
+    height, width = image.shape
+    max_radius_px = max_radius_px or 0.5 * min(height, width)
+    target = None if near_px is None else np.asarray(near_px, dtype=np.float64)
+    visited: list[tuple[int, int, int, int]] = []
+    for _ in range(MAX_BOX_PASSES):
+        found = _settle_pass(image, box, polarity, target)
+        if found is None:
+            return None
+        target = None
+        if found[-1] == box:
+            break
+        visited.append(box)
+        if found[-1] in visited:
+            # A cycle (a level flipping by one grey value as the region shifts by a pixel): its
+            # least region ends it, the same one whichever way the cycle was entered.
+            box = min(visited[visited.index(found[-1]):])
+            found = _settle_pass(image, box, polarity, None)
+            if found is None:
+                return None
+            break
+        box = found[-1]
+    else:
+        log.debug("region at %s does not settle around one silhouette", box[:2])
+        return None
+    outside, inside, contour, (x, y, w, h), _ = found
+    c0, r0, c1, r1 = box
+    # The silhouette with its holes filled: a sphere's image has none.
+    mask = np.zeros((r1 - r0, c1 - c0), dtype=np.uint8)
+    cv2.drawContours(mask, [contour], -1, 1, thickness=cv2.FILLED)
     area = float(cv2.contourArea(contour))
     if len(contour) < 8 or area <= 0:
         return None
@@ -161,8 +350,7 @@ def _check(image: np.ndarray, box, polarity, min_radius_px, max_radius_px, min_s
     if solidity < min_solidity or axis_ratio < min_axis_ratio:
         log.debug("blob at %s: solidity %.2f, axis ratio %.2f: not a sphere", (c0, r0), solidity, axis_ratio)
         return None
-    x, y, w, h = cv2.boundingRect(contour)
-    touches = (x + c0 <= 1 or y + r0 <= 1 or x + w + c0 >= image.shape[1] - 1 or y + h + r0 >= image.shape[0] - 1)
+    touches = (x + c0 <= 1 or y + r0 <= 1 or x + w + c0 >= width - 1 or y + h + r0 >= height - 1)
     moments = cv2.moments(mask, binaryImage=True)
     centre = np.array([moments["m10"] / moments["m00"] + c0, moments["m01"] / moments["m00"] + r0])
     return Blob(centre_px=centre, radius_px=float(radius), box=box, mask=mask, polarity=polarity,

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.ndimage import median_filter
 
 from probe.detect import Blob
 
@@ -62,6 +63,10 @@ class EdgePoints:
                           self.curvature_per_px[keep])
 
 
+_BAND_HALF = 3
+_BAND_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * _BAND_HALF + 1, 2 * _BAND_HALF + 1))
+
+
 def _window_half(blur_sigma_px: float) -> int:
     # The window must reach past the blurred step on both sides, plus one pixel
     # of slope across the three columns and one of placement error.
@@ -77,7 +82,7 @@ def rim_edges(image: np.ndarray, blob: Blob, *, max_blur_sigma_px: float = 1.5,
     image : ndarray, shape (H, W)
         The whole camera image.
     blob : Blob
-        Where the sphere is (from `probe.detect.find_blobs`).
+        Where the sphere is (from `probe.detect.find_blobs` or `probe.detect.blob_in_box`).
     max_blur_sigma_px : float
         Largest optical blur the window must tolerate, pixels.
     min_contrast_fraction : float
@@ -91,47 +96,63 @@ def rim_edges(image: np.ndarray, blob: Blob, *, max_blur_sigma_px: float = 1.5,
     """
     m = _window_half(max_blur_sigma_px)
     pad = m + 3
-    c0, r0, c1, r1 = blob.box
-    e0, f0 = max(c0 - pad, 0), max(r0 - pad, 0)
-    e1, f1 = min(c1 + pad, image.shape[1]), min(r1 + pad, image.shape[0])
+    height, width = image.shape
+    c0, r0, _, _ = blob.box
+    empty = EdgePoints(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+    rows_any = np.flatnonzero(blob.mask.any(axis=1))
+    cols_any = np.flatnonzero(blob.mask.any(axis=0))
+    if rows_any.size == 0:
+        return empty
+    # Only the band around the silhouette is needed, and the windows and filters of its pixels:
+    # the region is cut to that, which leaves every value the same as on the whole box.
+    reach = _BAND_HALF + pad
+    e0, f0 = max(c0 + int(cols_any[0]) - reach, 0), max(r0 + int(rows_any[0]) - reach, 0)
+    e1 = min(c0 + int(cols_any[-1]) + 1 + reach, width)
+    f1 = min(r0 + int(rows_any[-1]) + 1 + reach, height)
     roi = image[f0:f1, e0:e1].astype(np.float64)
-    mask = np.zeros(roi.shape, dtype=np.uint8)
-    mask[r0 - f0:r1 - f0, c0 - e0:c1 - e0] = blob.mask
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
-    band = (cv2.dilate(mask, kernel) > 0) & ~(cv2.erode(mask, kernel) > 0)
-
-    smooth = cv2.GaussianBlur(roi, (0, 0), 1.0)
-    gx = cv2.Sobel(smooth, cv2.CV_64F, 1, 0, ksize=3)
-    gy = cv2.Sobel(smooth, cv2.CV_64F, 0, 1, ksize=3)
-    mag = np.hypot(gx, gy)
-    contrast = abs(blob.inside_level - blob.outside_level)
-    # A blurred step of height C has a peak Sobel(3) response near 8 C / (sqrt(2 pi) sigma) / ... ;
-    # a relative threshold on the band's own maximum is independent of that constant.
-    band_peak = np.max(mag[band]) if band.any() else 0.0
-    strong = band & (mag > 0.25 * band_peak)
-    vertical = np.abs(gy) >= np.abs(gx)
-
     h, w = roi.shape
-    inner = np.zeros_like(strong)
-    inner[pad:h - pad, pad:w - pad] = True
-    strong &= inner
-    nms_v = (mag >= np.roll(mag, 1, axis=0)) & (mag > np.roll(mag, -1, axis=0))
-    nms_h = (mag >= np.roll(mag, 1, axis=1)) & (mag > np.roll(mag, -1, axis=1))
-    pick_v = strong & vertical & nms_v
-    pick_h = strong & ~vertical & nms_h
+    mask = np.zeros(roi.shape, dtype=np.uint8)
+    c1, r1 = c0 + blob.mask.shape[1], r0 + blob.mask.shape[0]
+    ya, yb, xa, xb = max(f0, r0), min(f1, r1), max(e0, c0), min(e1, c1)
+    mask[ya - f0:yb - f0, xa - e0:xb - e0] = blob.mask[ya - r0:yb - r0, xa - c0:xb - c0]
+    band = cv2.subtract(cv2.dilate(mask, _BAND_KERNEL), cv2.erode(mask, _BAND_KERNEL))
+    # The gradient only picks the edge pixels (the sub-pixel edge comes from the raw values): float32.
+    smooth = cv2.GaussianBlur(roi.astype(np.float32), (0, 0), 1.0)
+    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3)
+    mag = cv2.magnitude(gx, gy)
+    # A relative threshold on the band's own maximum is independent of the Sobel scale.
+    band_xy = cv2.findNonZero(band)  # row-major order, as np.nonzero
+    if band_xy is None:
+        return empty
+    band_cols, band_rows = band_xy.reshape(-1, 2).T
+    band_mag = mag[band_rows, band_cols]
+    band_peak = band_mag.max()
+    contrast = abs(blob.inside_level - blob.outside_level)
+    # Edge pixels: strong, not within ``pad`` of the image (or region) border, and a maximum of the
+    # gradient along its dominant axis (rows where |gy| >= |gx|, else columns).
+    lo_r, hi_r = max(r0, pad) - f0, min(r1, height - pad) - f0
+    lo_c, hi_c = max(c0, pad) - e0, min(c1, width - pad) - e0
+    ok = ((band_mag > 0.25 * band_peak) & (band_rows >= lo_r) & (band_rows < hi_r)
+          & (band_cols >= lo_c) & (band_cols < hi_c))
+    rr, cc, mm = band_rows[ok], band_cols[ok], band_mag[ok]
+    vertical = np.abs(gy[rr, cc]) >= np.abs(gx[rr, cc])
+    pick_v = vertical & (mm >= mag[rr - 1, cc]) & (mm > mag[rr + 1, cc])
+    pick_h = ~vertical & (mm >= mag[rr, cc - 1]) & (mm > mag[rr, cc + 1])
 
-    # Window sums and levels of every edge pixel, both orientations, in one set.
-    parts = []
-    for pick, transpose in ((pick_v, False), (pick_h, True)):
-        img = roi.T if transpose else roi
-        rows, cols = np.nonzero(pick.T if transpose else pick)
-        if rows.size:
-            sums, level_a, level_b, spread = _window_sums(img, rows, cols, m)
-            parts.append((rows, cols, sums, level_a, level_b, spread, np.full(rows.size, transpose)))
-    if not parts:
-        empty = np.zeros((0, 2))
-        return EdgePoints(empty, empty, np.zeros(0), np.zeros(0))
-    rows, cols, sums, level_a, level_b, spread, transposed = (np.concatenate(x) for x in zip(*parts))
+    # Both orientations in one set: the row-wise picks in row-major order, then the column-wise ones
+    # in column-major order (as on the transposed region); ``rows``/``cols`` are along/across the
+    # window, so for the column-wise picks they are the pixel's column and row.
+    hv, hc = rr[pick_h], cc[pick_h]
+    order_h = np.lexsort((hv, hc))
+    rows = np.concatenate([rr[pick_v], hc[order_h]])
+    cols = np.concatenate([cc[pick_v], hv[order_h]])
+    n_rowwise = int(np.count_nonzero(pick_v))
+    transposed = np.zeros(rows.size, dtype=bool)
+    transposed[n_rowwise:] = True
+    if rows.size == 0:
+        return empty
+    sums, level_a, level_b, spread = _window_sums(_window_blocks(roi, rows, cols, n_rowwise, m))
     inside_is_a = np.abs(level_a - blob.inside_level) < np.abs(level_b - blob.inside_level)
     inside = np.where(inside_is_a, level_a, level_b)
     outside = np.where(inside_is_a, level_b, level_a)
@@ -163,17 +184,22 @@ def rim_edges(image: np.ndarray, blob: Blob, *, max_blur_sigma_px: float = 1.5,
     return EdgePoints(points[keep], np.column_stack([nx, ny])[keep], step[keep], curv[keep])
 
 
+def _median(values: np.ndarray) -> float:
+    """np.median of a 1-D array, without its overhead."""
+    n = values.size
+    part = np.partition(values, [(n - 1) // 2, n // 2])
+    return 0.5 * (float(part[(n - 1) // 2]) + float(part[n // 2]))
+
+
 def _smooth_along(values: np.ndarray, half: int = 15) -> np.ndarray:
     """Running median along a closed rim; a point far from its neighbours keeps its own value."""
     n = values.size
     if n < 2 * half + 1:
         return values
-    padded = np.concatenate([values[-half:], values, values[:half]])
-    window = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1)
-    med = np.median(window, axis=1)
-    resid = values - med
-    sigma = 1.4826 * np.median(np.abs(resid)) + 1e-9
-    return np.where(np.abs(resid) < 4 * sigma, med, values)
+    med = median_filter(values, size=2 * half + 1, mode="wrap")
+    resid = np.abs(values - med)
+    sigma = 1.4826 * _median(resid) + 1e-9
+    return np.where(resid < 4 * sigma, med, values)
 
 
 def _blur_variance(spread: np.ndarray, slope: np.ndarray, keep: np.ndarray) -> float:
@@ -187,27 +213,53 @@ def _blur_variance(spread: np.ndarray, slope: np.ndarray, keep: np.ndarray) -> f
         return 0.0
     b2 = slope[keep] ** 2
     est = (spread[keep] - (b2 + 2) / 12.0) / (1 + b2)
-    return float(max(np.median(est), 0.0))
+    return float(max(_median(est), 0.0))
 
 
-def _window_sums(img: np.ndarray, rows: np.ndarray, cols: np.ndarray, m: int):
-    """Column sums (N, 3) over ``2m + 1`` rows at columns -1, 0, +1, the levels at both ends, and the
-    second moment (px^2) of the centre column's difference profile."""
-    offsets = np.arange(-m, m + 1)
-    rr = rows[:, None] + offsets[None, :]
-    sums = np.stack([img[rr, (cols + dc)[:, None]].sum(axis=1) for dc in (-1, 0, 1)], axis=1)
+def _window_blocks(roi: np.ndarray, rows: np.ndarray, cols: np.ndarray, n_rowwise: int, m: int) -> np.ndarray:
+    """Pixel values (N, 5, 2m + 1) around each edge pixel: five lines across the window's axis, each
+    ``2m + 1`` long along it; down the rows for the first ``n_rowwise`` pixels, along the columns for
+    the rest (whose ``rows``/``cols`` are the pixel's column and row)."""
+    width = roi.shape[1]
+    across, along = np.arange(-2, 3)[:, None], np.arange(-m, m + 1)[None, :]
+    down = (rows[:n_rowwise] * width + cols[:n_rowwise])[:, None, None] + (along * width + across)
+    side = (cols[n_rowwise:] * width + rows[n_rowwise:])[:, None, None] + (along + across * width)
+    return roi.ravel().take(np.concatenate([down, side]))
+
+
+def _window_weights(m: int) -> np.ndarray:
+    """(2m + 1, 6) weights along a window line: its sum; its first two and last two pixels; and the net
+    step, first and second moments (px, px^2) of its difference profile, as weights on the pixels."""
+    n = 2 * m + 1
+    pos = np.arange(-m, m) + 0.5  # position of the difference between pixels k and k + 1
+    w = np.zeros((n, 6))
+    w[:, 0] = 1.0
+    w[[0, 1], 1] = 1.0
+    w[[-2, -1], 2] = 1.0
+    for col, f in ((3, np.ones_like(pos)), (4, pos), (5, pos * pos)):
+        # sum_k (x[k+1] - x[k]) f[k] = sum_j x[j] (f[j-1] - f[j]), with f = 0 beyond the ends.
+        w[1:, col] += f
+        w[:-1, col] -= f
+    return w
+
+
+def _window_sums(block: np.ndarray):
+    """Column sums (N, 3) over the ``2m + 1`` rows of each window at columns -1, 0, +1, the levels
+    at both ends, and the second moment (px^2) of the centre column's difference profile.
+
+    Every pixel value is an integer and every weight a multiple of 1/4, so these are exact."""
+    n, _, length = block.shape
+    out = (block.reshape(-1, length) @ _window_weights((length - 1) // 2)).reshape(n, 5, 6)
+    sums = out[:, 1:4, 0]
     # Levels from the two end rows over five columns: ten pixels each side.
-    cc = cols[:, None] + np.arange(-2, 3)[None, :]
-    level_a = 0.5 * (img[(rows - m)[:, None], cc].mean(axis=1) + img[(rows - m + 1)[:, None], cc].mean(axis=1))
-    level_b = 0.5 * (img[(rows + m)[:, None], cc].mean(axis=1) + img[(rows + m - 1)[:, None], cc].mean(axis=1))
-    profile = img[rr, cols[:, None]]
-    diff = np.diff(profile, axis=1)
-    diff *= np.sign(diff.sum(axis=1, keepdims=True))
-    pos = offsets[:-1] + 0.5
-    total = diff.sum(axis=1)
-    total = np.where(np.abs(total) > 1e-9, total, 1.0)
-    mean = (diff * pos).sum(axis=1) / total
-    spread = (diff * (pos[None, :] - mean[:, None]) ** 2).sum(axis=1) / total
+    level_a = 0.1 * out[:, :, 1].sum(axis=1)
+    level_b = 0.1 * out[:, :, 2].sum(axis=1)
+    total, first, second = out[:, 2, 3], out[:, 2, 4], out[:, 2, 5]
+    flat = total == 0
+    total = np.where(flat, 1.0, total)
+    mean = first / total
+    # A profile with no net step has no spread to speak of.
+    spread = np.where(flat, 0.0, second / total - mean * mean)
     return sums, level_a, level_b, spread
 
 

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Sequence
 
+import cv2
 import numpy as np
 
 from calibration.camera import Camera
 from probe.centre import MIN_EDGE_POINTS, CentreFit, FitFailure, Method, ellipse_centre_px, fit_centre
-from probe.detect import Blob, Polarity, find_blobs
+from probe.detect import Blob, Polarity, Workspace, find_blobs
 from probe.edges import EdgePoints, rim_edges
 
 log = logging.getLogger(__name__)
@@ -62,24 +64,62 @@ class ImageResult:
     rejected: tuple[Rejected, ...]
 
 
+_EYE3 = np.eye(3)
+# OpenCV's fixed-point un-distortion as a first guess: Newton's method (`Camera.undistort`) then
+# needs a single step to the same root.
+_GUESS_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 1e-15)
+
+
+def rays_through(camera: Camera, points_px: np.ndarray) -> np.ndarray:
+    """Unit rays (N, 3), camera frame, through distorted pixels (N, 2); NaN where un-distortion fails."""
+    guess = cv2.undistortPoints(np.ascontiguousarray(points_px).reshape(-1, 1, 2), camera.camera_matrix,
+                                camera.dist, R=_EYE3, P=_EYE3, criteria=_GUESS_CRITERIA).reshape(-1, 2)
+    xy = camera.pixels_to_normalised(points_px, initial=guess)
+    rays = np.column_stack([xy, np.ones(len(xy))])
+    return rays / np.sqrt(np.einsum("ij,ij->i", rays, rays))[:, None]
+
+
 def locate_blob(camera: Camera, image: np.ndarray, blob: Blob, *, method: Method = "best",
                 min_radius_px: float = 8.0, max_radius_px: float | None = None,
-                rng: np.random.Generator | None = None) -> list[SphereImage] | Rejected:
+                rng: np.random.Generator | None = None,
+                seed: tuple[np.ndarray, float] | None = None) -> list[SphereImage] | Rejected:
     """Edge points, un-distortion and centre fit for one blob.
 
     With ``best``, the rim points the first fit rejects are fitted again: two
     spheres overlapping in the image make one blob, and the second rim is there.
+    ``seed`` is a predicted cone (unit axis in the camera frame, half-angle)
+    for a blob expected to hold one sphere; see `probe.centre.fit_cone_robust`.
     """
+    return locate_blobs(camera, image, [blob], method=method, min_radius_px=min_radius_px,
+                        max_radius_px=max_radius_px, rng=rng, seeds=[seed])[0]
+
+
+def locate_blobs(camera: Camera, image: np.ndarray, blobs: Sequence[Blob], *, method: Method = "best",
+                 min_radius_px: float = 8.0, max_radius_px: float | None = None,
+                 rng: np.random.Generator | None = None,
+                 seeds: Sequence[tuple[np.ndarray, float] | None] | None = None) -> list[list[SphereImage] | Rejected]:
+    """`locate_blob` on each of several blobs of one image (the rim points of all un-distorted at
+    once); ``seeds`` holds one predicted cone or None per blob."""
+    edges = [rim_edges(image, blob) for blob in blobs]
+    counts = [len(e) for e in edges]
+    rays = np.split(rays_through(camera, np.concatenate([e.points_px for e in edges])), np.cumsum(counts)[:-1]) \
+        if sum(counts) else [np.zeros((0, 3)) for _ in blobs]
+    seeds = seeds if seeds is not None else [None] * len(blobs)
+    return [_fit_blob(camera, blob, e, r, method=method, min_radius_px=min_radius_px, max_radius_px=max_radius_px,
+                      rng=rng, seed=seed) for blob, e, r, seed in zip(blobs, edges, rays, seeds)]
+
+
+def _fit_blob(camera: Camera, blob: Blob, edges: EdgePoints, rays: np.ndarray, *, method: Method,
+              min_radius_px: float, max_radius_px: float | None, rng: np.random.Generator | None,
+              seed: tuple[np.ndarray, float] | None) -> list[SphereImage] | Rejected:
+    """The centre fit(s) of one blob from its edge points and their rays."""
     where = (float(blob.centre_px[0]), float(blob.centre_px[1]))
-    edges = rim_edges(image, blob)
     if len(edges) == 0:
         return Rejected(where, "no edge points on the rim")
-    xy = camera.pixels_to_normalised(edges.points_px)
-    finite = np.all(np.isfinite(xy), axis=1)
-    edges, xy = edges.subset(finite), xy[finite]
-    rays = np.column_stack([xy, np.ones(len(xy))])
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    fit = fit_centre(camera, rays, method=method, rng=rng)
+    finite = np.all(np.isfinite(rays), axis=1)
+    if not finite.all():
+        edges, rays = edges.subset(finite), rays[finite]
+    fit = fit_centre(camera, rays, method=method, rng=rng, seed=seed)
     if not fit:
         assert isinstance(fit, FitFailure)
         return Rejected(where, fit.reason)
@@ -117,7 +157,7 @@ def _sphere_image(camera: Camera, blob: Blob, edges: EdgePoints, rays: np.ndarra
 def locate_in_image(camera: Camera, image: np.ndarray, *, method: Method = "best",
                     polarity: Polarity = "auto", min_radius_px: float = 8.0,
                     max_radius_px: float | None = None,
-                    rng: np.random.Generator | None = None) -> ImageResult:
+                    rng: np.random.Generator | None = None, workspace: Workspace | None = None) -> ImageResult:
     """Find and locate every sphere image in one camera image.
 
     Parameters
@@ -128,18 +168,23 @@ def locate_in_image(camera: Camera, image: np.ndarray, *, method: Method = "best
         Grey image, uint8 or uint16.
     method : {"ellipse", "cone-linear", "cone-nonlinear", "best"}
         Centre estimator, see `probe.centre`.
+    workspace : Workspace, optional
+        Buffers reused from frame to frame for the search (see `probe.detect.find_blobs`).
     """
     if image.shape != (camera.height, camera.width):
         raise ValueError(f"image is {image.shape[1]}x{image.shape[0]}, camera {camera.name!r} is "
                          f"{camera.width}x{camera.height}")
+    blobs = find_blobs(image, polarity=polarity, min_radius_px=min_radius_px, max_radius_px=max_radius_px,
+                       workspace=workspace)
     spheres, rejected = [], []
-    for blob in find_blobs(image, polarity=polarity, min_radius_px=min_radius_px, max_radius_px=max_radius_px):
+    inside = []
+    for blob in blobs:
         if blob.touches_border:
-            rejected.append(Rejected((float(blob.centre_px[0]), float(blob.centre_px[1])),
-                                     "cut by the image border"))
-            continue
-        out = locate_blob(camera, image, blob, method=method, min_radius_px=min_radius_px,
-                          max_radius_px=max_radius_px, rng=rng)
+            rejected.append(Rejected((float(blob.centre_px[0]), float(blob.centre_px[1])), "cut by the image border"))
+        else:
+            inside.append(blob)
+    for out in locate_blobs(camera, image, inside, method=method, min_radius_px=min_radius_px,
+                            max_radius_px=max_radius_px, rng=rng):
         if isinstance(out, Rejected):
             rejected.append(out)
         else:

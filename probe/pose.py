@@ -24,15 +24,18 @@ from __future__ import annotations
 
 import itertools
 import logging
-from dataclasses import dataclass
+from concurrent.futures import Executor
+from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
 import numpy as np
 
+from calibration.camera import Camera
 from calibration.probe_file import ProbeGeometry
 from calibration.rig import Rig
+from probe.detect import Workspace
 from probe.locate import ImageResult, SphereImage, locate_in_image
-from probe.stereo import fit_sphere_to_rims, match_views, rim_residuals, triangulate
+from probe.stereo import pair_agreement
 
 log = logging.getLogger(__name__)
 
@@ -57,11 +60,13 @@ class PoseOptions:
 
 @dataclass(frozen=True, eq=False)
 class SphereUse:
-    """One probe sphere used in a frame: its index in the probe file and its located centre."""
+    """One probe sphere used in a frame: its index in the probe file, its located centre and the
+    sphere images (by camera name) it came from."""
 
     index: int
     centre_world_mm: np.ndarray
     residual_mm: float
+    views: dict[str, SphereImage] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,12 +151,30 @@ class Candidate:
     keys: frozenset[tuple[int, int]]
 
 
+def sphere_pair(cam_a: Camera, cam_b: Camera, si: SphereImage, sj: SphereImage, *, epipolar_tol_px: float = 3.0,
+                size_tol: float = 0.05) -> tuple[np.ndarray, float] | None:
+    """Whether sphere images in two views can be one sphere: its centre (the midpoint of the two
+    centre rays) and diameter, mm, or None. The test of `candidates_from_views`."""
+    ray_a, ray_b = si.fit.axis_cam @ cam_a.rotation, sj.fit.axis_cam @ cam_b.rotation
+    agree = pair_agreement(cam_a, cam_b, ray_a, ray_b, si.centre_px, sj.centre_px, si.radius_px(cam_a),
+                           sj.radius_px(cam_b), tol_a_px=epipolar_tol_px, tol_b_px=epipolar_tol_px,
+                           size_tol=size_tol)
+    if agree is None:
+        return None
+    centre = agree[0]
+    dia = 0.5 * sum(2 * np.linalg.norm(centre - c.centre_world_mm) * np.sin(v.fit.half_angle_rad)
+                    for c, v in ((cam_a, si), (cam_b, sj)))
+    return centre, float(dia)
+
+
 def candidates_from_views(rig: Rig, per_view: Sequence[ImageResult], *, epipolar_tol_px: float = 3.0,
                           size_tol: float = 0.05) -> list[Candidate]:
     """Every pair of sphere images, from every pair of views, that could be one sphere.
 
     Unlike `probe.stereo.match_views`, nothing is decided here: ambiguous pairs
-    all become candidates, and the probe's layout chooses among them.
+    all become candidates, and the probe's layout chooses among them. A
+    candidate's centre is the midpoint of its two centre rays (a start for the
+    rim fit of `pose_from_assignment`).
     """
     out = []
     cams = rig.cameras[: len(per_view)]
@@ -159,16 +182,10 @@ def candidates_from_views(rig: Rig, per_view: Sequence[ImageResult], *, epipolar
         va, vb = per_view[a].spheres, per_view[b].spheres
         for i, si in enumerate(va):
             for j, sj in enumerate(vb):
-                pair = (cams[a], cams[b])
-                result = match_views(pair, [[si.centre_px], [sj.centre_px]],
-                                     [[si.radius_px(pair[0])], [sj.radius_px(pair[1])]],
-                                     epipolar_tol_px=epipolar_tol_px, epipolar_tol_fraction=0.0, size_tol=size_tol)
-                if not result.matches:
+                pair = sphere_pair(cams[a], cams[b], si, sj, epipolar_tol_px=epipolar_tol_px, size_tol=size_tol)
+                if pair is None:
                     continue
-                tri = triangulate(pair, [si.centre_px, sj.centre_px], [si.fit.cov_centre_px2, sj.fit.cov_centre_px2])
-                dia = float(np.mean([2 * np.linalg.norm(tri.centre_world_mm - c.centre_world_mm) * np.sin(s.fit.half_angle_rad)
-                                     for c, s in zip(pair, (si, sj))]))
-                out.append(Candidate(tri.centre_world_mm, dia, {cams[a].name: si, cams[b].name: sj},
+                out.append(Candidate(pair[0], pair[1], {cams[a].name: si, cams[b].name: sj},
                                      frozenset({(a, i), (b, j)})))
     return out
 
@@ -234,44 +251,110 @@ def assign_spheres(candidates: Sequence[Candidate], probe: ProbeGeometry,
     return sorted(found.values(), key=lambda h: (-len(h[1]), h[0]))
 
 
-def _refine(rig: Rig, views: Sequence[dict[str, SphereImage]], model_index: Sequence[int],
-            probe: ProbeGeometry, world_from_probe: np.ndarray,
+@dataclass(frozen=True, eq=False)
+class _RimRays:
+    """The rim rays of several spheres in all their views, concatenated sphere by sphere.
+
+    ``rays_world`` (N, 3) unit; each ray belongs to one term (a sphere in a view): ``term`` (N,)
+    its index, ``term_origin_world_mm`` (T, 3) the camera centre, ``term_focal_px`` (T,),
+    ``term_sphere`` (T,) the sphere's index (0..S-1). ``sphere`` (N,) is each ray's sphere and
+    ``starts`` (S,) where each sphere's rays begin.
+    """
+
+    rays_world: np.ndarray
+    term: np.ndarray
+    term_origin_world_mm: np.ndarray
+    term_focal_px: np.ndarray
+    term_sphere: np.ndarray
+    sphere: np.ndarray
+    starts: np.ndarray
+
+    @classmethod
+    def of(cls, rig: Rig, views: Sequence[dict[str, SphereImage]]) -> "_RimRays":
+        rays, origins, focals, spheres, counts = [], [], [], [], []
+        for s, sphere_views in enumerate(views):
+            for name, view in sphere_views.items():
+                cam = rig.camera(name)
+                rays.append(view.rays_cam[view.fit.inliers] @ cam.rotation)
+                origins.append(cam.centre_world_mm)
+                focals.append(cam.focal_px)
+                spheres.append(s)
+                counts.append(len(rays[-1]))
+        term = np.repeat(np.arange(len(counts)), counts)
+        term_sphere = np.array(spheres)
+        sphere = term_sphere[term]
+        return cls(np.concatenate(rays), term, np.array(origins), np.array(focals), term_sphere, sphere,
+                   np.searchsorted(sphere, np.arange(len(views))))
+
+    def residuals(self, centres_world_mm: np.ndarray, radii_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`probe.stereo.rim_residuals` of every ray (N,) px and d residual / d centre (N, 3) px/mm,
+        for sphere centres (S, 3) and radii (S,)."""
+        # What depends on the sphere and camera only, once per term.
+        v = centres_world_mm[self.term_sphere] - self.term_origin_world_mm
+        length = np.sqrt(np.einsum("ij,ij->i", v, v))
+        ratio = radii_mm[self.term_sphere] / length
+        theta = np.arcsin(ratio)
+        # d theta/dC = -R / (L^2 cos theta) a, folded with the focal length.
+        k_theta = self.term_focal_px * ratio / (length * np.sqrt(1.0 - ratio * ratio))
+        a = (v / length[:, None])[self.term]
+        focal = self.term_focal_px[self.term]
+        cos = np.einsum("ij,ij->i", self.rays_world, a)
+        across = self.rays_world - cos[:, None] * a
+        sin = np.sqrt(np.einsum("ij,ij->i", across, across))
+        resid = focal * (np.arctan2(sin, cos) - theta[self.term])
+        # d angle/dC = -(u - cos a) / (L sin).
+        d_angle = across * (-focal / (length[self.term] * np.maximum(sin, 1e-12)))[:, None]
+        return resid, d_angle + a * k_theta[self.term][:, None]
+
+
+def _sphere_centres(rim: _RimRays, seeds_world_mm: np.ndarray, radii_mm: np.ndarray,
+                    iterations: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    """Each sphere's centre fitted to its own rim rays with a known radius (Gauss-Newton, all spheres at
+    once, as `probe.stereo.fit_sphere_to_rims` one at a time); returns centres (S, 3) and their
+    covariances (S, 3, 3), mm."""
+    centres = np.array(seeds_world_mm, dtype=np.float64)
+    for _ in range(iterations):
+        r, jac = rim.residuals(centres, radii_mm)
+        jtj = np.add.reduceat(np.einsum("ni,nj->nij", jac, jac), rim.starts, axis=0)
+        jtr = np.add.reduceat(jac * r[:, None], rim.starts, axis=0)
+        delta = -np.linalg.solve(jtj, jtr[:, :, None])[:, :, 0]
+        centres += delta
+        if np.max(np.abs(delta)) < 1e-13 * (1 + np.max(np.abs(centres))):
+            break
+    # The covariance from the last step's system: the step was below rounding.
+    counts = np.diff(np.append(rim.starts, len(r)))
+    variance = np.add.reduceat(r * r, rim.starts) / np.maximum(counts - 3, 1)
+    return centres, np.linalg.inv(jtj) * variance[:, None, None]
+
+
+def _refine(rim: _RimRays, model_index: np.ndarray, probe: ProbeGeometry, world_from_probe: np.ndarray,
             iterations: int = 15) -> tuple[np.ndarray, np.ndarray, float]:
     """Pose of least rim residual over all spheres and views; returns pose, 6x6 covariance, rim RMS px.
 
     The covariance is over (rotation vector, translation), left perturbation, rad and mm.
     """
-    terms = []
-    for sphere_views, j in zip(views, model_index):
-        for name, view in sphere_views.items():
-            cam = rig.camera(name)
-            rays = view.rays_cam[view.fit.inliers] @ cam.rotation
-            terms.append((j, rays, cam.centre_world_mm, cam.focal_px))
-    model = probe.sphere_centres_probe_mm
-    radii = 0.5 * probe.sphere_diameters_mm
+    model = probe.sphere_centres_probe_mm[model_index]
+    radii = 0.5 * probe.sphere_diameters_mm[model_index]
     pose = world_from_probe.copy()
 
     def evaluate(p):
-        res, jac = [], []
-        for j, rays, origin, f in terms:
-            arm = p[:3, :3] @ model[j]
-            r, d_c, _ = rim_residuals(rays, origin, f, arm + p[:3, 3], radii[j])
-            # Left perturbation: C' = exp([w]) R p + t + dt, so dC/dw = -[R p]x, dC/dt = I.
-            res.append(r)
-            jac.append(np.column_stack([d_c @ -_skew(arm), d_c]))
-        return np.concatenate(res), np.concatenate(jac)
+        arms = model @ p[:3, :3].T
+        r, d_c = rim.residuals(arms + p[:3, 3], radii)
+        # Left perturbation: C' = exp([w]) R p + t + dt, so dC/dw = -[R p]x, dC/dt = I.
+        return r, np.hstack([np.cross(arms[rim.sphere], d_c), d_c])
 
     for _ in range(iterations):
         r, jac = evaluate(pose)
-        delta = np.linalg.lstsq(jac, -r, rcond=None)[0]
+        jtj = jac.T @ jac
+        delta = -np.linalg.solve(jtj, r @ jac)
         pose = pose.copy()
         pose[:3, :3] = _rodrigues(delta[:3]) @ pose[:3, :3]
         pose[:3, 3] += delta[3:]
         if np.max(np.abs(delta)) < 1e-13:
             break
-    r, jac = evaluate(pose)
+    # The covariance and RMS from the last step's system: the step was below rounding.
     dof = max(len(r) - 6, 1)
-    cov = np.linalg.inv(jac.T @ jac) * float(r @ r) / dof
+    cov = np.linalg.inv(jtj) * float(r @ r) / dof
     return pose, cov, float(np.sqrt(np.mean(r**2)))
 
 
@@ -306,28 +389,31 @@ def solve_probe_pose(rig: Rig, candidates: Sequence[Candidate], probe: ProbeGeom
         if len(other) == len(assign) and other != assign and other_rms < 3 * rms + options.distance_tol_mm / 4:
             return ProbePose("ambiguous", f"two assignments of {len(assign)} spheres fit the probe "
                                           f"(RMS {rms:.3f} and {other_rms:.3f} mm)")
-    loc = list(assign.keys())
-    mod = np.array([assign[i] for i in loc])
+    return pose_from_assignment(rig, [candidates[i] for i in assign], [assign[i] for i in assign], probe,
+                                options=options)
+
+
+def pose_from_assignment(rig: Rig, candidates: Sequence[Candidate], model_index: Sequence[int],
+                         probe: ProbeGeometry, *, options: PoseOptions = PoseOptions()) -> ProbePose:
+    """The pose and tip from candidates already assigned to probe spheres (``model_index[k]`` is the
+    probe sphere of ``candidates[k]``): each sphere's centre from its rims, the weighted rigid fit of
+    those, then the refinement on all rims at once. The tracker (`probe.track`) ends here too.
+    """
+    mod = np.asarray(model_index, dtype=int)
     model = probe.sphere_centres_probe_mm
     radii = 0.5 * probe.sphere_diameters_mm
+    rim = _RimRays.of(rig, [c.views for c in candidates])
     # Each used sphere's own centre: its rims in all its views, with the probe file's diameter.
-    located = []
-    for i, j in zip(loc, mod):
-        views = candidates[i].views
-        cams = [rig.camera(name) for name in views]
-        rays = [v.rays_cam[v.fit.inliers] @ cam.rotation for v, cam in zip(views.values(), cams)]
-        located.append(fit_sphere_to_rims(cams, rays, centre_world_mm=candidates[i].centre_world_mm,
-                                          radius_mm=radii[j], fit_radius=False))
-    measured = np.array([r.centre_world_mm for r in located])
-    weights = np.array([1.0 / np.trace(r.cov_centre_world_mm2) for r in located])
+    measured, covs = _sphere_centres(rim, np.array([c.centre_world_mm for c in candidates]), radii[mod])
+    weights = 1.0 / np.trace(covs, axis1=1, axis2=2)
     pose = fit_rigid(model[mod], measured, weights if np.all(np.isfinite(weights) & (weights > 0)) else None)
     cov_pose, rim_rms = None, float("nan")
     if options.refine:
-        pose, cov_pose, rim_rms = _refine(rig, [candidates[i].views for i in loc], mod, probe, pose)
+        pose, cov_pose, rim_rms = _refine(rim, mod, probe, pose)
     resid = np.linalg.norm(_apply(pose, model[mod]) - measured, axis=1)
     rms = float(np.sqrt(np.mean(resid**2)))
-    used = tuple(sorted((SphereUse(int(j), c, float(r)) for j, c, r in zip(mod, measured, resid)),
-                        key=lambda u: u.index))
+    used = tuple(sorted((SphereUse(int(j), c, float(r), dict(cand.views))
+                         for j, c, r, cand in zip(mod, measured, resid, candidates)), key=lambda u: u.index))
     tip = _apply(pose, probe.tip_probe_mm[None])[0]
     cov_tip = _tip_covariance(pose, cov_pose, probe.tip_probe_mm) if cov_pose is not None else np.full((3, 3), np.nan)
     if rms > options.max_rms_mm:
@@ -339,11 +425,25 @@ def solve_probe_pose(rig: Rig, candidates: Sequence[Candidate], probe: ProbeGeom
 
 def track_frame(rig: Rig, images: Sequence[np.ndarray], probe: ProbeGeometry, *,
                 options: PoseOptions = PoseOptions(), min_radius_px: float = 8.0,
-                rng: np.random.Generator | None = None) -> tuple[ProbePose, tuple[ImageResult, ...]]:
-    """The per-frame stage: locate spheres in every view, then the probe's pose and tip."""
+                rng: np.random.Generator | None = None, pool: Executor | None = None,
+                workspaces: Sequence[Workspace] | None = None) -> tuple[ProbePose, tuple[ImageResult, ...]]:
+    """The per-frame stage: locate spheres in every view, then the probe's pose and tip.
+
+    With a ``pool`` the views are located in parallel (OpenCV and most of numpy release the GIL);
+    ``workspaces`` (one per camera) hold buffers reused from frame to frame. A shared ``rng`` is
+    drawn from in view order, so it runs the views one after the other.
+    """
     if len(images) < 2 or len(images) > len(rig):
         raise ValueError(f"tracking needs one image per camera of a rig of 2 or more; got {len(images)} "
                          f"images for {len(rig)} cameras")
-    per_view = tuple(locate_in_image(cam, img, method="best", min_radius_px=min_radius_px, rng=rng)
-                     for cam, img in zip(rig.cameras, images))
+    spaces = list(workspaces) if workspaces is not None else [None] * len(images)
+
+    def locate(k: int) -> ImageResult:
+        return locate_in_image(rig.cameras[k], images[k], method="best", min_radius_px=min_radius_px, rng=rng,
+                               workspace=spaces[k])
+
+    if pool is not None and rng is None:
+        per_view = tuple(pool.map(locate, range(len(images))))
+    else:
+        per_view = tuple(locate(k) for k in range(len(images)))
     return solve_probe_pose(rig, candidates_from_views(rig, per_view), probe, options=options), per_view

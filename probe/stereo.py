@@ -239,6 +239,43 @@ def _closest_point(o1, d1, o2, d2) -> np.ndarray:
     return 0.5 * (o1 + s * d1 + o2 + t * d2)
 
 
+def pair_agreement(cam_a: Camera, cam_b: Camera, ray_a_world: np.ndarray, ray_b_world: np.ndarray,
+                   centre_a_px: np.ndarray, centre_b_px: np.ndarray, radius_a_px: float, radius_b_px: float, *,
+                   tol_a_px: float, tol_b_px: float, size_tol: float) -> tuple[np.ndarray, float, float] | None:
+    """Whether two views' centre rays can show one sphere.
+
+    Parameters
+    ----------
+    cam_a, cam_b : Camera
+    ray_a_world, ray_b_world : ndarray, shape (3,)
+        Rays through the centre images, world frame.
+    centre_a_px, centre_b_px : ndarray, shape (2,)
+        The centre images, distorted px.
+    radius_a_px, radius_b_px : float
+        Silhouette radii, px.
+    tol_a_px, tol_b_px : float
+        Largest reprojection error of the two rays' midpoint in each view.
+    size_tol : float
+        Greatest relative difference of the sphere sizes the two views imply.
+
+    Returns
+    -------
+    (midpoint_world_mm, error_a_px, error_b_px), or None when they disagree.
+    """
+    point = _closest_point(cam_a.centre_world_mm, ray_a_world, cam_b.centre_world_mm, ray_b_world)
+    if cam_a.to_cam(point)[0, 2] <= 0 or cam_b.to_cam(point)[0, 2] <= 0:
+        return None
+    e_a = float(np.linalg.norm(cam_a.project(point)[0] - centre_a_px))
+    e_b = float(np.linalg.norm(cam_b.project(point)[0] - centre_b_px))
+    if e_a > tol_a_px or e_b > tol_b_px:
+        return None
+    size_a = radius_a_px * np.linalg.norm(point - cam_a.centre_world_mm) / cam_a.focal_px
+    size_b = radius_b_px * np.linalg.norm(point - cam_b.centre_world_mm) / cam_b.focal_px
+    if abs(size_a - size_b) > size_tol * 0.5 * (size_a + size_b):
+        return None
+    return point, e_a, e_b
+
+
 def match_views(cameras: Sequence[Camera], centres_px: Sequence[Sequence[np.ndarray]],
                 radii_px: Sequence[Sequence[float]], *, epipolar_tol_px: float = 3.0,
                 epipolar_tol_fraction: float = 0.04, size_tol: float = 0.15) -> MatchResult:
@@ -269,20 +306,13 @@ def match_views(cameras: Sequence[Camera], centres_px: Sequence[Sequence[np.ndar
         err_px = np.full_like(cost, np.inf)
         for i, ci in enumerate(centres_px[0]):
             for j, cj in enumerate(centres_px[k]):
-                point = _closest_point(ref.centre_world_mm, ref_rays[i], cam.centre_world_mm,
-                                       cam.rays_world(cj)[0])
-                if ref.to_cam(point)[0, 2] <= 0 or cam.to_cam(point)[0, 2] <= 0:
-                    continue
-                e_ref = np.linalg.norm(ref.project(point)[0] - ci)
-                e_k = np.linalg.norm(cam.project(point)[0] - cj)
                 tol_i = epipolar_tol_px + epipolar_tol_fraction * radii_px[0][i]
                 tol_j = epipolar_tol_px + epipolar_tol_fraction * radii_px[k][j]
-                if e_ref > tol_i or e_k > tol_j:
+                agree = pair_agreement(ref, cam, ref_rays[i], cam.rays_world(cj)[0], ci, cj, radii_px[0][i],
+                                       radii_px[k][j], tol_a_px=tol_i, tol_b_px=tol_j, size_tol=size_tol)
+                if agree is None:
                     continue
-                size_ref = radii_px[0][i] * np.linalg.norm(point - ref.centre_world_mm) / ref.focal_px
-                size_k = radii_px[k][j] * np.linalg.norm(point - cam.centre_world_mm) / cam.focal_px
-                if abs(size_ref - size_k) > size_tol * 0.5 * (size_ref + size_k):
-                    continue
+                _, e_ref, e_k = agree
                 cost[i, j] = max(e_ref / tol_i, e_k / tol_j)
                 err_px[i, j] = max(e_ref, e_k)
         chosen: list[int | None] = [None] * n_ref

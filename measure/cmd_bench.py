@@ -1,0 +1,283 @@
+"""`spherecmm bench`: speed and tip accuracy of the per-frame stage, beside a plain OpenCV pipeline.
+
+For each resolution asked for, the example rig (configs/rig.toml, its
+intrinsics scaled to the size) watches the example 5-sphere probe move along
+one lap of a closed path (`measure.simulate.path_poses`); the frames are
+rendered once and held in memory, so image decoding is not part of the
+per-frame stage (it is timed on its own, PNG). Then, in one run and on the same
+frames:
+
+- ``search``: the first-frame full search (`probe.track.ProbeTracker.search`);
+- ``tracked``: `probe.track.ProbeTracker.track` frame after frame, cycling
+  through the lap (any frame the tracker had to search counts too);
+- ``baseline``: `measure.baseline.baseline_frame` (full-frame Canny,
+  contours, fitEllipse centres, cv2.triangulatePoints, Kabsch).
+
+Each gets the median and 99th percentile of its wall-clock time per stereo
+frame and the RMS tip error against ground truth, sqrt(sum |e|^2 / n) over the
+frames with a tip. The tracked tips are also compared with the search's on the
+same frames. ``--memory-frames N`` runs N tracked frames on the smallest size
+and reports the growth of the resident set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calibration.probe_file import ProbeGeometry, load_probe
+from calibration.rig import Rig, load_rig
+from measure.baseline import baseline_frame
+from measure.errors import UserError
+from measure.simulate import path_poses, render_probe
+from probe.render import RenderSettings
+from probe.track import ProbeTracker
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+RESOLUTIONS = "4872x3248,2448x2048"
+SETTINGS = RenderSettings(bit_depth=8, blur_sigma_px=0.9, noise_dn=2.0)
+WARMUP_FRAMES = 10
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="benchmark the per-frame stage against a plain OpenCV pipeline",
+                       description="Render the example probe moving along a path once per resolution, then time "
+                                   "the full search, the tracked frames and a plain OpenCV pipeline on the same "
+                                   "frames and give each one's tip error against ground truth.")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--frames", type=int, default=40, metavar="N",
+                   help="distinct frames rendered along one lap of the path (default 40)")
+    p.add_argument("--tracked", type=int, default=300, metavar="N",
+                   help="tracked frames timed per resolution, cycling through the lap (default 300)")
+    p.add_argument("--resolutions", default=RESOLUTIONS, metavar="WxH,...",
+                   help=f"stereo image sizes (default {RESOLUTIONS})")
+    p.add_argument("--rig", help="rig file whose cameras are scaled to each size (default: configs/rig.toml)")
+    p.add_argument("--probe", help="probe file (default: configs/probe.toml)")
+    p.add_argument("--workers", type=int, metavar="N", help="threads for the views (default: one per camera)")
+    p.add_argument("--memory-frames", type=int, default=0, metavar="N",
+                   help="also run N tracked frames on the smallest size and report the resident-set growth")
+    p.add_argument("--seed", type=int, default=1, help="seed of the image noise")
+    p.set_defaults(func=run)
+
+
+def _resolutions(text: str) -> list[tuple[int, int]]:
+    out = []
+    for part in text.split(","):
+        try:
+            w, h = (int(x) for x in part.lower().split("x"))
+        except ValueError:
+            raise UserError(f"--resolutions: {part!r} is not WIDTHxHEIGHT") from None
+        if w < 64 or h < 64:
+            raise UserError(f"--resolutions: {part!r} is too small")
+        out.append((w, h))
+    return out
+
+
+def scaled_rig(rig: Rig, width: int, height: int) -> Rig:
+    """The rig with each camera's intrinsics scaled to ``width`` (same field across, same lens)."""
+    cams = []
+    for cam in rig.cameras:
+        k = width / cam.width
+        cams.append(replace(cam, width=width, height=height, fx=cam.fx * k, fy=cam.fy * k,
+                            cx=0.5 * (width - 1) + (cam.cx - 0.5 * (cam.width - 1)) * k,
+                            cy=0.5 * (height - 1) + (cam.cy - 0.5 * (cam.height - 1)) * k))
+    return Rig(tuple(cams), rig.units)
+
+
+def _render(job) -> list[np.ndarray]:
+    rig, probe, pose, seed = job
+    return render_probe(rig, probe, pose, settings=SETTINGS, rng=np.random.default_rng(seed))
+
+
+def _stats(ms: list[float]) -> tuple[float, float]:
+    return float(np.median(ms)), float(np.percentile(ms, 99))
+
+
+def _rms(errors: list[float]) -> float:
+    return float(np.sqrt(np.mean(np.square(errors)))) if errors else float("nan")
+
+
+def _machine() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "opencv": cv2.__version__,
+            "numpy": np.__version__, "load_average": [round(x, 2) for x in os.getloadavg()]}
+
+
+def _rss_mb() -> float:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, frames: int, tracked: int,
+                     workers: int | None, seed: int, say) -> tuple[list[dict], dict, list]:
+    """The three cases at one size; returns the cases, extra figures and the rendered frames."""
+    rig = scaled_rig(rig, *size)
+    poses = path_poses(frames, rig, probe)
+    truth = poses[:, :3, :3] @ probe.tip_probe_mm + poses[:, :3, 3]
+    say(f"{size[0]}x{size[1]}: rendering {frames} stereo frames")
+    with ProcessPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
+        images = list(pool.map(_render, [(rig, probe, p, seed * 100003 + k) for k, p in enumerate(poses)]))
+    ok, png = cv2.imencode(".png", images[0][0])
+    decode = []
+    for _ in range(10):
+        t0 = time.perf_counter()
+        cv2.imdecode(png, cv2.IMREAD_UNCHANGED)
+        decode.append(1e3 * (time.perf_counter() - t0))
+
+    cases, extra = [], {}
+    with ProbeTracker(rig, probe, workers=workers) as tracker:
+        say(f"{size[0]}x{size[1]}: full search on each frame")
+        for imgs in images[:2]:
+            tracker.search(imgs)
+        search_ms, search_err, search_tips = [], [], []
+        for k, imgs in enumerate(images):
+            t0 = time.perf_counter()
+            pose = tracker.search(imgs)
+            search_ms.append(1e3 * (time.perf_counter() - t0))
+            search_tips.append(pose.tip_world_mm if pose else None)
+            if pose:
+                search_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[k])))
+        cases.append(_case(size, "search", search_ms, search_err, frames))
+
+        say(f"{size[0]}x{size[1]}: {tracked} tracked frames")
+        tracker.reset()
+        for k in range(WARMUP_FRAMES):
+            tracker.track(images[k % frames])
+        track_ms, track_err, same, modes = [], [], [], []
+        for n in range(tracked):
+            k = (WARMUP_FRAMES + n) % frames
+            t0 = time.perf_counter()
+            pose, info = tracker.track(images[k])
+            track_ms.append(1e3 * (time.perf_counter() - t0))
+            modes.append(info.mode)
+            if pose:
+                track_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[k])))
+                if search_tips[k] is not None:
+                    same.append(float(np.linalg.norm(pose.tip_world_mm - search_tips[k])))
+        case = _case(size, "tracked", track_ms, track_err, tracked)
+        case["tracked_share"] = modes.count("tracked") / len(modes)
+        cases.append(case)
+        extra["same_tip_as_search_max_mm"] = max(same) if same else float("nan")
+
+    say(f"{size[0]}x{size[1]}: baseline on each frame")
+    base_ms, base_err = [], []
+    baseline_frame(rig, images[0], probe)
+    for k, imgs in enumerate(images):
+        t0 = time.perf_counter()
+        result = baseline_frame(rig, imgs, probe)
+        base_ms.append(1e3 * (time.perf_counter() - t0))
+        if result:
+            base_err.append(float(np.linalg.norm(result.tip_world_mm - truth[k])))
+    cases.append(_case(size, "baseline", base_ms, base_err, frames))
+    extra["decode_png_ms"] = float(np.median(decode))
+    extra["speedup_tracked_vs_baseline"] = cases[2]["median_ms"] / cases[1]["median_ms"]
+    extra["tip_error_ratio_baseline_vs_tracked"] = cases[2]["tip_rms_mm"] / cases[1]["tip_rms_mm"]
+    return cases, extra, images
+
+
+def _case(size, method: str, ms: list[float], errors: list[float], frames: int) -> dict:
+    median, p99 = _stats(ms)
+    return {"resolution": list(size), "method": method, "median_ms": median, "p99_ms": p99,
+            "tip_rms_mm": _rms(errors), "frames": len(ms), "failed": frames - len(errors)}
+
+
+def memory_run(rig: Rig, probe: ProbeGeometry, images: list, frames: int, *, workers: int | None, say) -> dict:
+    """Resident-set size over ``frames`` tracked frames (cycling ``images``), MB."""
+    say(f"memory: {frames} tracked frames")
+    samples = []
+    with ProbeTracker(rig, probe, workers=workers) as tracker:
+        for n in range(frames):
+            tracker.track(images[n % len(images)])
+            if n % max(frames // 20, 1) == 0 or n == frames - 1:
+                samples.append((n, _rss_mb()))
+    # The first tenth warms caches and pools up; growth is counted from there.
+    start = next(mb for n, mb in samples if n >= frames // 10)
+    return {"frames": frames, "rss_start_mb": start, "rss_end_mb": samples[-1][1],
+            "rss_growth_mb": samples[-1][1] - start, "rss_max_mb": max(mb for _, mb in samples)}
+
+
+def _json_safe(obj):
+    """NaN and infinities (a case with no tip) as JSON null."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def run(args: argparse.Namespace) -> int:
+    sizes = _resolutions(args.resolutions)
+    if args.frames < 4 or args.tracked < 1:
+        raise UserError("--frames must be at least 4 and --tracked at least 1")
+    rig = load_rig(args.rig or CONFIGS / "rig.toml")
+    probe = load_probe(args.probe or CONFIGS / "probe.toml")
+    if len(rig) < 2:
+        raise UserError(f"{args.rig}: the bench needs a rig of two or more cameras")
+
+    def say(text: str) -> None:
+        if not args.json:
+            print(f"  {text}", flush=True)
+
+    machine = _machine()
+    cases, per_size, last = [], {}, None
+    for size in sizes:
+        c, extra, images = bench_resolution(rig, probe, size, frames=args.frames, tracked=args.tracked,
+                                            workers=args.workers, seed=args.seed, say=say)
+        cases += c
+        per_size[f"{size[0]}x{size[1]}"] = extra
+        last = (size, images)
+        del images
+    out = {"cases": cases, "speedup_tracked_vs_baseline": per_size[f"{sizes[0][0]}x{sizes[0][1]}"][
+        "speedup_tracked_vs_baseline"], "per_resolution": per_size, "machine": machine}
+    if args.memory_frames:
+        smallest = min(sizes, key=lambda s: s[0] * s[1])
+        images = last[1] if last[0] == smallest else bench_resolution(
+            rig, probe, smallest, frames=args.frames, tracked=1, workers=args.workers, seed=args.seed, say=say)[2]
+        out["memory"] = memory_run(scaled_rig(rig, *smallest), probe, images, args.memory_frames,
+                                   workers=args.workers, say=say)
+    out["machine"]["load_average_after"] = [round(x, 2) for x in os.getloadavg()]
+    if args.json:
+        print(json.dumps(_json_safe(out)))
+        return 0
+    print(f"machine: {machine['cpu']}, {machine['cores']} cores, load average {machine['load_average']} "
+          f"before, {out['machine']['load_average_after']} after")
+    print(f"{'resolution':>11s} {'method':>9s} {'median ms':>10s} {'p99 ms':>8s} {'tip RMS mm':>11s} {'frames':>7s}")
+    for c in cases:
+        note = f"  ({100 * c['tracked_share']:.0f} % tracked)" if "tracked_share" in c else ""
+        failed = f"  {c['failed']} without a tip" if c["failed"] else ""
+        print(f"{c['resolution'][0]:>5d}x{c['resolution'][1]:<5d} {c['method']:>9s} {c['median_ms']:10.1f} "
+              f"{c['p99_ms']:8.1f} {c['tip_rms_mm']:11.5f} {c['frames']:7d}{note}{failed}")
+    for name, extra in per_size.items():
+        print(f"{name}: tracked {extra['speedup_tracked_vs_baseline']:.1f}x faster than the baseline, tip error "
+              f"{extra['tip_error_ratio_baseline_vs_tracked']:.0f}x smaller; same tip as the search to "
+              f"{extra['same_tip_as_search_max_mm']:.1e} mm; PNG decode {extra['decode_png_ms']:.1f} ms per image")
+    if "memory" in out:
+        m = out["memory"]
+        print(f"memory: {m['frames']} tracked frames, resident set {m['rss_start_mb']:.1f} -> {m['rss_end_mb']:.1f} MB "
+              f"(growth {m['rss_growth_mb']:+.1f} MB)")
+    return 0

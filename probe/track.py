@@ -1,0 +1,319 @@
+"""The real-time per-frame stage: the probe followed from frame to frame.
+
+After a frame where the probe was found, each sphere's image region is predicted
+from the last pose and its velocity (constant velocity in SE(3)), and only those
+regions are processed; each predicted cone also seeds the sphere's centre fit in
+place of RANSAC. A full search (`probe.pose.track_frame`, which finds regions on
+a decimated image) runs on the first frame, when a sphere seen in the last frame
+is lost, and whenever the tracked spheres do not give a pose.
+
+The tracked tip is the full search's on the same frame, to rounding: both paths
+run the same per-blob functions (`probe.detect.blob_in_box`, whose region settles
+on the same blob wherever it starts; `probe.locate.locate_blob`, whose robust fit
+runs to the same fixed point from a predicted cone as from RANSAC's sample) and
+end in the same estimator (`probe.pose.pose_from_assignment`, which converges to
+the same optimum from any nearby start). For rigs of two cameras; with more, a
+tracked sphere uses its first two views and the search may pick another pair.
+
+The views run in a thread pool (OpenCV and numpy's larger loops release the GIL)
+and the search's decimation buffers are reused from frame to frame.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Literal, Sequence
+
+import numpy as np
+
+from calibration.probe_file import ProbeGeometry
+from calibration.rig import Rig
+from probe.detect import Blob, Workspace, blob_in_box, box_around
+from probe.locate import Rejected, SphereImage, locate_blobs
+from probe.pose import (Candidate, PoseOptions, ProbePose, _apply, fit_rigid, pose_from_assignment, sphere_pair,
+                        track_frame)
+from probe.render import rim_rays
+
+log = logging.getLogger(__name__)
+
+Mode = Literal["tracked", "searched"]
+# Rays around each predicted cone whose images bound the predicted silhouette.
+_RIM_SAMPLES = 32
+
+
+@dataclass(frozen=True)
+class TrackInfo:
+    """How one frame was processed.
+
+    ``mode`` is "tracked" (predicted regions only) or "searched" (a full search);
+    ``reason`` says why a search ran (empty when tracked). Times are wall-clock
+    milliseconds: ``view_ms`` locating the spheres in each view (in parallel),
+    ``locate_ms`` all views, ``pose_ms`` the pose from the located spheres,
+    ``search_ms`` the full search (0 when none ran) and ``total_ms`` the frame.
+    """
+
+    mode: Mode
+    reason: str
+    view_ms: tuple[float, ...]
+    locate_ms: float
+    pose_ms: float
+    search_ms: float
+    total_ms: float
+
+
+@dataclass(frozen=True, eq=False)
+class _ViewResult:
+    """The spheres tracked in one view: probe index -> sphere image; the expected ones not found;
+    the groups of probe indices that shared one blob (their labels are only a first guess)."""
+
+    found: dict[int, SphereImage]
+    missing: frozenset[int]
+    shared: tuple[tuple[int, ...], ...]
+    ms: float
+
+
+class ProbeTracker:
+    """Follows the probe through a stream of synchronised frames.
+
+    Parameters
+    ----------
+    rig : Rig
+        The calibrated cameras; images come in its camera order.
+    probe : ProbeGeometry
+        The probe's spheres and tip.
+    options : PoseOptions
+        Gates and tolerances of the pose (as for `probe.pose.track_frame`).
+    min_radius_px : float
+        Smallest sphere image of the full search, px.
+    workers : int, optional
+        Threads for the views (default: one per camera).
+
+    Use as a context manager, or call `close`, to stop the threads.
+    """
+
+    def __init__(self, rig: Rig, probe: ProbeGeometry, *, options: PoseOptions = PoseOptions(),
+                 min_radius_px: float = 8.0, workers: int | None = None) -> None:
+        if len(rig) < 2:
+            raise ValueError(f"tracking needs a rig of 2 or more cameras, got {len(rig)}")
+        self.rig = rig
+        self.probe = probe
+        self.options = options
+        self.min_radius_px = float(min_radius_px)
+        self._pool = ThreadPoolExecutor(max_workers=workers or len(rig), thread_name_prefix="spherecmm-view")
+        self._workspaces = [Workspace() for _ in rig.cameras]
+        self.reset()
+
+    # ----------------------------------------------------------------- state
+    def reset(self) -> None:
+        """Forget the probe: the next frame is searched."""
+        self._last: np.ndarray | None = None
+        self._previous: np.ndarray | None = None
+        # Per view: probe sphere index -> polarity of its blob, for the spheres used in the last frame.
+        self._seen: list[dict[int, str]] = [{} for _ in self.rig.cameras]
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
+
+    def __enter__(self) -> "ProbeTracker":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def world_from_probe(self) -> np.ndarray | None:
+        """The last pose found, or None."""
+        return None if self._last is None else self._last.copy()
+
+    # ----------------------------------------------------------------- frames
+    def track(self, images: Sequence[np.ndarray]) -> tuple[ProbePose, TrackInfo]:
+        """The probe in one frame (one image per camera, rig order), tracked when possible."""
+        started = time.perf_counter()
+        if len(images) != len(self.rig):
+            raise ValueError(f"{len(images)} images for a rig of {len(self.rig)} cameras")
+        for cam, img in zip(self.rig.cameras, images):
+            if img.shape != (cam.height, cam.width):
+                raise ValueError(f"image is {img.shape[1]}x{img.shape[0]}, camera {cam.name!r} is "
+                                 f"{cam.width}x{cam.height}")
+        if self._last is None:
+            return self._search(images, started, "no pose to track from", (), 0.0, 0.0)
+        predicted = self._predict()
+        views = list(self._pool.map(lambda k: self._track_view(k, images[k], predicted), range(len(images))))
+        locate_ms = 1e3 * (time.perf_counter() - started)
+        view_ms = tuple(v.ms for v in views)
+        lost = [(j, self.rig.cameras[k].name) for k, v in enumerate(views) for j in sorted(v.missing)
+                if j in self._seen[k]]
+        if lost:
+            return self._search(images, started, f"sphere {lost[0][0]} lost in {lost[0][1]}", view_ms, locate_ms, 0.0)
+        t_pose = time.perf_counter()
+        pose, why = self._pose(views)
+        pose_ms = 1e3 * (time.perf_counter() - t_pose)
+        if pose is None or not pose:
+            reason = why if pose is None else f"tracked spheres give no pose: {pose.status}: {pose.reason}"
+            return self._search(images, started, reason, view_ms, locate_ms, pose_ms)
+        self._accept(pose)
+        return pose, TrackInfo("tracked", "", view_ms, locate_ms, pose_ms, 0.0,
+                               1e3 * (time.perf_counter() - started))
+
+    def search(self, images: Sequence[np.ndarray]) -> ProbePose:
+        """A full search of one frame, whatever the state (the state is updated from it)."""
+        pose, _ = self._search(images, time.perf_counter(), "asked for", (), 0.0, 0.0)
+        return pose
+
+    # ----------------------------------------------------------------- internals
+    def _search(self, images, started: float, reason: str, view_ms, locate_ms: float,
+                pose_ms: float) -> tuple[ProbePose, TrackInfo]:
+        log.debug("full search: %s", reason)
+        t0 = time.perf_counter()
+        pose, _ = track_frame(self.rig, images, self.probe, options=self.options, min_radius_px=self.min_radius_px,
+                              pool=self._pool, workspaces=self._workspaces)
+        search_ms = 1e3 * (time.perf_counter() - t0)
+        if pose:
+            self._accept(pose)
+        else:
+            self.reset()
+        return pose, TrackInfo("searched", reason, view_ms, locate_ms, pose_ms, search_ms,
+                               1e3 * (time.perf_counter() - started))
+
+    def _accept(self, pose: ProbePose) -> None:
+        self._previous, self._last = self._last, pose.world_from_probe
+        self._seen = [{u.index: u.views[cam.name].blob.polarity for u in pose.spheres if cam.name in u.views}
+                      for cam in self.rig.cameras]
+
+    def _predict(self) -> np.ndarray:
+        """The pose expected in this frame: the last one moved on by the last frame-to-frame motion."""
+        if self._previous is None:
+            return self._last
+        motion = self._last @ np.linalg.inv(self._previous)
+        return motion @ self._last
+
+    def _track_view(self, k: int, image: np.ndarray, predicted: np.ndarray) -> _ViewResult:
+        t0 = time.perf_counter()
+        cam = self.rig.cameras[k]
+        radii = 0.5 * self.probe.sphere_diameters_mm
+        centres_cam = cam.to_cam(_apply(predicted, self.probe.sphere_centres_probe_mm))
+        dist = np.linalg.norm(centres_cam, axis=1)
+        ahead = centres_cam[:, 2] > 1.5 * radii
+        # Predicted silhouettes: the images of rays around each predicted tangent cone.
+        cones = [(centres_cam[j] / dist[j], float(np.arcsin(min(radii[j] / dist[j], 1.0)))) for j in range(len(radii))]
+        rims = np.concatenate([rim_rays(a, h, _RIM_SAMPLES) for a, h in cones])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rim_px = cam.normalised_to_pixels(rims[:, :2] / rims[:, 2:3]).reshape(len(radii), _RIM_SAMPLES, 2)
+        polarities = self._seen[k]
+        default = max(set(polarities.values()), key=list(polarities.values()).count) if polarities else "bright"
+        groups: dict[tuple, tuple[Blob, list[int]]] = {}
+        missing: set[int] = set()
+        for j in range(len(radii)):
+            if not ahead[j] or rims[j * _RIM_SAMPLES:(j + 1) * _RIM_SAMPLES, 2].min() <= 0:
+                continue
+            px = rim_px[j]
+            if not np.all(np.isfinite(px)):
+                continue  # beyond the lens model's fold: not in the image
+            x0, y0 = np.floor(px.min(axis=0)).astype(int)
+            x1, y1 = np.ceil(px.max(axis=0)).astype(int)
+            if x1 < 0 or y1 < 0 or x0 >= cam.width or y0 >= cam.height:
+                continue
+            # A sphere the border cuts is tried too: its blob says so, as it does to the search.
+            start = box_around((int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)), cam.width, cam.height)
+            blob = blob_in_box(image, start, polarities.get(j, default), min_radius_px=self.min_radius_px,
+                               near_px=np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)]))
+            if blob is None or blob.touches_border:
+                missing.add(j)
+                continue
+            groups.setdefault((blob.box, blob.polarity), (blob, []))[1].append(j)
+        found: dict[int, SphereImage] = {}
+        shared = []
+        blobs = list(groups.values())
+        # A blob holding one predicted sphere gets its cone as the fit's start; two spheres
+        # overlapping in the image make one blob, fitted as the search fits it.
+        seeds = [cones[js[0]] if len(js) == 1 else None for _, js in blobs]
+        located = locate_blobs(cam, image, [b for b, _ in blobs], min_radius_px=self.min_radius_px, seeds=seeds)
+        for (blob, js), out in zip(blobs, located):
+            if isinstance(out, Rejected):
+                missing.update(js)
+                continue
+            for sphere in out:
+                # Nearest predicted centre (by ray angle) among this blob's spheres still free.
+                free = [j for j in js if j not in found]
+                if not free:
+                    break
+                j = min(free, key=lambda j: -float(sphere.fit.axis_cam @ cones[j][0]))
+                found[j] = sphere
+            missing.update(j for j in js if j not in found)
+            if len(js) > 1:
+                shared.append(tuple(js))
+        return _ViewResult(found, frozenset(missing), tuple(shared), 1e3 * (time.perf_counter() - t0))
+
+    def _pose(self, views: Sequence[_ViewResult]) -> tuple[ProbePose | None, str]:
+        """The pose from the tracked spheres, gated as the search's assignment would gate them.
+
+        Two spheres that overlap in a view share a blob, and which fit is which is not known from
+        the prediction: every way of labelling them is tried, and the one whose spheres agree
+        between the views and fit the probe's layout best is taken (as the search's assignment
+        would take it); two that fit about as well go to the search.
+        """
+        pairs: dict[tuple, tuple | None] = {}
+        tried = [self._assigned(found, pairs) for found in _labellings(views)]
+        valid = [t for t in tried if t[0] is not None]
+        if not valid:
+            return None, tried[0][1]
+        valid.sort(key=lambda t: (-len(t[0]), t[2]))
+        candidates, model_index, rms = valid[0]
+        for other in valid[1:]:
+            if len(other[0]) == len(candidates) and other[2] < 3 * rms + self.options.distance_tol_mm / 4:
+                return None, "overlapping spheres could be labelled either way"
+        return pose_from_assignment(self.rig, candidates, model_index, self.probe, options=self.options), ""
+
+    def _assigned(self, found: Sequence[dict[int, SphereImage]], pairs: dict):
+        """Candidates of one labelling of the tracked spheres and their layout RMS, mm; or
+        (None, reason, inf) when they do not make the probe."""
+        cams = self.rig.cameras
+        candidates, model_index = [], []
+        for j in range(len(self.probe.sphere_diameters_mm)):
+            where = [k for k, f in enumerate(found) if j in f]
+            if len(where) < 2:
+                continue
+            a, b = where[:2]
+            si, sj = found[a][j], found[b][j]
+            key = (a, b, id(si), id(sj))
+            if key not in pairs:
+                pairs[key] = sphere_pair(cams[a], cams[b], si, sj)
+            pair = pairs[key]
+            if pair is None:
+                if j in self._seen[a] and j in self._seen[b]:
+                    return None, f"sphere {j} no longer agrees between {cams[a].name} and {cams[b].name}", np.inf
+                continue
+            candidates.append(Candidate(pair[0], pair[1], {cams[a].name: si, cams[b].name: sj},
+                                        frozenset({(a, j), (b, j)})))
+            model_index.append(j)
+        if len(candidates) < self.options.min_spheres:
+            return None, f"{len(candidates)} spheres tracked, {self.options.min_spheres} needed", np.inf
+        model = self.probe.sphere_centres_probe_mm[model_index]
+        centres = np.array([c.centre_world_mm for c in candidates])
+        off = np.linalg.norm(_apply(fit_rigid(model, centres), model) - centres, axis=1)
+        dia_off = np.abs(np.array([c.diameter_mm for c in candidates]) - self.probe.sphere_diameters_mm[model_index])
+        if off.max() > self.options.distance_tol_mm or dia_off.max() > self.options.diameter_tol_mm:
+            return None, "tracked spheres do not fit the probe's layout", np.inf
+        return candidates, model_index, float(np.sqrt(np.mean(off**2)))
+
+
+def _labellings(views: Sequence[_ViewResult]) -> list[list[dict[int, SphereImage]]]:
+    """Every way of labelling the spheres of shared blobs (per view, the found dict), the guess first."""
+    options = []
+    for v in views:
+        per_group = []
+        for js in v.shared:
+            spheres = [v.found[j] for j in js if j in v.found]
+            per_group.append([dict(zip(perm, spheres)) for perm in itertools.permutations(js, len(spheres))])
+        choices = []
+        for combo in itertools.product(*per_group):
+            found = {j: s for j, s in v.found.items() if not any(j in js for js in v.shared)}
+            for part in combo:
+                found.update(part)
+            choices.append(found)
+        options.append(choices)
+    return [list(combo) for combo in itertools.product(*options)]
