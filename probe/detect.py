@@ -167,6 +167,7 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
                 if area < min_area:
                     continue
                 inner: list[tuple] = []
+                brighter: list[tuple] = []
                 if depth < 3:
                     values = sign * (small[y0 + y:y0 + y + h, x0 + x:x0 + x + w][region > 0] - bg)
                     higher = 0.5 * float(np.percentile(values, 95))
@@ -176,9 +177,17 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
                         split_area = sum(np.pi * (r / factor) ** 2 for _, r in inner)
                         if inner and split_area > 0.7 * area:
                             inner = []
+                    # A small sphere inside a large dimmer region (an occluder filling most of it)
+                    # barely moves the 95th percentile: split at half the region's peak as well. What
+                    # the region itself gives stays too; the rim fit rejects outlines that are no rim.
+                    peak = 0.5 * float(np.percentile(values, 99.5))
+                    if not inner and peak > max(level, higher) + step:
+                        brighter = [b for b in search(x0 + x, y0 + y, x0 + x + w, y0 + y + h, peak, depth + 1)
+                                    if np.pi * (b[1] / factor) ** 2 < 0.5 * area]
                 if inner:
                     boxes += inner
                     continue
+                boxes += brighter
                 if area <= max_area:
                     cx, cy = x0 + x, y0 + y
                     margin = int(0.25 * max(w, h) * factor) + 12

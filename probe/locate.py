@@ -19,6 +19,10 @@ log = logging.getLogger(__name__)
 # The least share of a blob's edge points on the chosen rim: two equal spheres overlapping
 # in the image each keep a little under half; clutter keeps far less.
 MIN_RIM_FRACTION = 0.25
+# Sub-pixel rim edges scatter by about a tenth of a pixel even in noisy 8-bit images; a robustly
+# fitted "rim" scattering this much is the outline of something else (an occluder), not a sphere.
+# (The paper's methods keep every edge point by design, so their answers are reported as they are.)
+MAX_RIM_RMS_PX = 0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,6 +129,8 @@ def _fit_blob(camera: Camera, blob: Blob, edges: EdgePoints, rays: np.ndarray, *
         return Rejected(where, fit.reason)
     if fit.inlier_count < MIN_RIM_FRACTION * len(rays):
         return Rejected(where, f"no rim: only {fit.inlier_count} of {len(rays)} edge points agree on one sphere")
+    if method == "best" and fit.rms_residual_px > MAX_RIM_RMS_PX:
+        return Rejected(where, f"the edge points do not lie on one rim (RMS {fit.rms_residual_px:.2f} px)")
     found = [_sphere_image(camera, blob, edges, rays, fit, method)]
     if method == "best":
         rest = ~fit.inliers
