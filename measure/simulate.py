@@ -18,18 +18,8 @@ import numpy as np
 
 from calibration.probe_file import ProbeGeometry
 from calibration.rig import Rig
+from probe.pose import rotation_from_vector
 from probe.render import Occluder, RenderSettings, Sphere, render_rig
-
-
-def rotation_from_vector(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of a rotation vector (3,), rad (Rodrigues)."""
-    w = np.asarray(w, dtype=np.float64)
-    angle = np.linalg.norm(w)
-    if angle < 1e-15:
-        return np.eye(3)
-    k = w / angle
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
 
 
 def facing_pose(position_world_mm: np.ndarray, tilt_rad: float, tilt_azimuth_rad: float,

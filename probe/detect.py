@@ -87,16 +87,21 @@ def _median_of_histogram(values: np.ndarray, counts: np.ndarray) -> float:
 
 
 def background_and_noise(small: np.ndarray) -> tuple[float, float]:
-    """Median and MAD-sigma of an integer image, from its histogram (no sort of the pixels)."""
+    """Median, and the noise sigma from neighbouring pixels' differences, of an integer image.
+
+    Both from histograms (no sort of the pixels). The noise comes from differences because a
+    large uniform object (an occluder, a backdrop) makes the image's own spread bimodal; the
+    MAD of horizontal neighbours' differences, over sqrt(2), sees only the noise.
+    """
     bins = 256 if small.dtype == np.uint8 else 65536
     hist = cv2.calcHist([small], [0], None, [bins], [0, bins]).ravel()
     values = np.flatnonzero(hist)
-    counts = hist[values]
-    bg = _median_of_histogram(values, counts)
-    dist = np.abs(values - bg)
-    order = np.argsort(dist, kind="stable")
-    mad = _median_of_histogram(dist[order], counts[order])
-    return bg, 1.4826 * mad + 1e-6
+    bg = _median_of_histogram(values, hist[values])
+    diff = cv2.absdiff(small[:, 1:], small[:, :-1])
+    dhist = cv2.calcHist([diff], [0], None, [bins], [0, bins]).ravel()
+    dvalues = np.flatnonzero(dhist)
+    mad = _median_of_histogram(dvalues, dhist[dvalues])
+    return bg, 1.4826 * mad / np.sqrt(2) + 1e-6
 
 
 def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px: float = 8.0,

@@ -96,7 +96,8 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
 
-def _rodrigues(w: np.ndarray) -> np.ndarray:
+def rotation_from_vector(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a rotation vector (3,), rad (Rodrigues; first order near zero)."""
     angle = np.linalg.norm(w)
     if angle < 1e-15:
         return np.eye(3) + _skew(w)
@@ -348,7 +349,7 @@ def _refine(rim: _RimRays, model_index: np.ndarray, probe: ProbeGeometry, world_
         jtj = jac.T @ jac
         delta = -np.linalg.solve(jtj, r @ jac)
         pose = pose.copy()
-        pose[:3, :3] = _rodrigues(delta[:3]) @ pose[:3, :3]
+        pose[:3, :3] = rotation_from_vector(delta[:3]) @ pose[:3, :3]
         pose[:3, 3] += delta[3:]
         if np.max(np.abs(delta)) < 1e-13:
             break
