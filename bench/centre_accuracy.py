@@ -191,6 +191,7 @@ def main() -> int:
                   f"{row['failed']:6d} {row['median_3d_mm']:14.5f} {row['worst_3d_mm']:13.5f}")
     best, occ = report["clear"]["best"], report["occluded_30pct"]["best"]
     checks = [
+        ("best located the sphere in every view", best["failed"] == 0 and occ["failed"] == 0),
         ("best median centre error <= 0.01 px", best["median_px"] <= LIMITS["median_px"]),
         ("best worst centre error <= 0.03 px", best["worst_px"] <= LIMITS["worst_px"]),
         ("best worst centre error, 30 % occluded, <= 0.05 px", occ["worst_px"] <= LIMITS["occluded_worst_px"]),
