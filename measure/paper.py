@@ -291,8 +291,36 @@ def _trial_errors(camera: Camera, rim_px: np.ndarray, truth_px: np.ndarray, *, n
     return out
 
 
+class _TrialErrors:
+    """Statistics over the last axis (trials) of ``errors_px`` (n_methods, ..., trials), pixels."""
+
+    methods: tuple[str, ...]
+    errors_px: np.ndarray
+
+    @property
+    def trials(self) -> int:
+        return int(self.errors_px.shape[-1])
+
+    @property
+    def mean_error_px(self) -> np.ndarray:
+        """Mean over successful trials, shape (n_methods, ...), pixels."""
+        return _nanstat(np.nanmean, self.errors_px)
+
+    @property
+    def std_error_px(self) -> np.ndarray:
+        return _nanstat(np.nanstd, self.errors_px)
+
+    @property
+    def failures(self) -> np.ndarray:
+        return np.count_nonzero(~np.isfinite(self.errors_px), axis=-1)
+
+    def mean_of(self, method: str) -> np.ndarray:
+        """Mean error of one method, shape of one method's row without trials, pixels."""
+        return self.mean_error_px[self.methods.index(method)]
+
+
 @dataclass(frozen=True, eq=False)
-class NoiseStudy:
+class NoiseStudy(_TrialErrors):
     """Centre errors under edge noise (Fig. 4).
 
     Attributes
@@ -319,30 +347,9 @@ class NoiseStudy:
     focal_px: float
     azimuth_deg: float
 
-    @property
-    def trials(self) -> int:
-        return int(self.errors_px.shape[-1])
-
-    @property
-    def mean_error_px(self) -> np.ndarray:
-        """Mean over successful trials, shape (n_methods, n_beta, n_noise), pixels."""
-        return _nanstat(np.nanmean, self.errors_px)
-
-    @property
-    def std_error_px(self) -> np.ndarray:
-        return _nanstat(np.nanstd, self.errors_px)
-
-    @property
-    def failures(self) -> np.ndarray:
-        return np.count_nonzero(~np.isfinite(self.errors_px), axis=-1)
-
-    def mean_of(self, method: str) -> np.ndarray:
-        """Mean error of one method, shape (n_beta, n_noise), pixels."""
-        return self.mean_error_px[self.methods.index(method)]
-
 
 @dataclass(frozen=True, eq=False)
-class MissingEdgeStudy:
+class MissingEdgeStudy(_TrialErrors):
     """Centre errors with a contiguous arc of the rim missing (Fig. 5).
 
     Attributes
@@ -370,27 +377,6 @@ class MissingEdgeStudy:
     distance_mm: float
     focal_px: float
     azimuth_deg: float
-
-    @property
-    def trials(self) -> int:
-        return int(self.errors_px.shape[-1])
-
-    @property
-    def mean_error_px(self) -> np.ndarray:
-        """Shape (n_methods, n_missing, n_noise), pixels."""
-        return _nanstat(np.nanmean, self.errors_px)
-
-    @property
-    def std_error_px(self) -> np.ndarray:
-        return _nanstat(np.nanstd, self.errors_px)
-
-    @property
-    def failures(self) -> np.ndarray:
-        return np.count_nonzero(~np.isfinite(self.errors_px), axis=-1)
-
-    def mean_of(self, method: str) -> np.ndarray:
-        """Mean error of one method, shape (n_missing, n_noise), pixels."""
-        return self.mean_error_px[self.methods.index(method)]
 
 
 def _nanstat(func, errors: np.ndarray) -> np.ndarray:
