@@ -34,9 +34,11 @@ Laser & Optoelectronics Progress 56(2) (2019) 021501, doi:10.3788/LOP56.021501.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 from scipy.optimize import least_squares
 
@@ -166,6 +168,81 @@ def _result(method: str, camera: Camera, axis: np.ndarray, half_angle: float, ra
                      rms_residual_px=rms)
 
 
+# ------------------------------------------------------------ compiled kernels
+# A rim has a few hundred rays, so numpy calls on them cost more in dispatch than in arithmetic; the
+# robust fit and the ellipse fit therefore run as numba kernels, one call per stage, without the GIL
+# (the views' threads run in parallel). No fastmath: tracked and searched frames must agree exactly.
+# Numba raises ZeroDivisionError where numpy gives inf or NaN, hence `_k_div` wherever a divisor may
+# be zero. Status codes of the kernels; the wrappers turn them into `FitFailure` reasons.
+_OK = 0
+_NOT_FORWARD = 1
+_NOT_FINITE = 2
+_ON_A_LINE = 3
+_CONE_ON_A_LINE = 4
+_NEED_RANSAC = 5
+_NO_CONE = 6
+_NO_RIM = 7
+_TOO_FEW_AGREE = 8
+_SINGULAR = 9
+_FALLBACK = 10
+_NO_ELLIPSE = 11
+
+_REASONS = {
+    _ON_A_LINE: "edge points lie on a line: no rim through them",
+    _CONE_ON_A_LINE: "edge points lie on a line: no cone through them",
+    _NO_CONE: "no plausible cone through the edge points",
+    _NO_RIM: "no consistent rim among the edge points",
+    _TOO_FEW_AGREE: "too few edge points agree on one rim",
+}
+_NO_SAMPLES = np.zeros((0, 3), dtype=np.int64)
+_NO_SEED = np.zeros(3)
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_div(a, b):
+    """``a / b`` with numpy's inf and NaN where ``b`` is zero."""
+    if b != 0.0:
+        return a / b
+    if a != a or a == 0.0:
+        return np.nan
+    return np.inf if (a > 0.0) == (math.copysign(1.0, b) > 0.0) else -np.inf
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_solve(a, b):
+    """``a x = b`` for small square ``a`` (k, k) and ``b`` (k, m) by LU with partial pivoting, as
+    LAPACK's gesv; returns x and False where a pivot is exactly zero (numpy's LinAlgError)."""
+    k, m = b.shape
+    lu = a.copy()
+    x = b.copy()
+    for col in range(k):
+        p = col
+        for r in range(col + 1, k):
+            if abs(lu[r, col]) > abs(lu[p, col]):
+                p = r
+        if lu[p, col] == 0.0:
+            return x, False
+        if p != col:
+            for c in range(k):
+                lu[col, c], lu[p, c] = lu[p, c], lu[col, c]
+            for c in range(m):
+                x[col, c], x[p, c] = x[p, c], x[col, c]
+        inv = 1.0 / lu[col, col]
+        for r in range(col + 1, k):
+            g = lu[r, col] * inv
+            for c in range(col + 1, k):
+                lu[r, c] -= g * lu[col, c]
+            for c in range(m):
+                x[r, c] -= g * x[col, c]
+    for col in range(k - 1, -1, -1):
+        for c in range(m):
+            s = x[col, c]
+            for r in range(col + 1, k):
+                s -= lu[col, r] * x[r, c]
+            x[col, c] = s / lu[col, col]
+    return x, True
+
+
 # --------------------------------------------------------------------- ellipse
 def fit_ellipse(points: np.ndarray) -> np.ndarray | None:
     """Conic coefficients ``(a, b, c, d, e, f)`` of an ellipse through points (N, 2).
@@ -213,7 +290,23 @@ def ellipse_centre(conic: np.ndarray) -> np.ndarray:
 
 
 def ellipse_centre_px(camera: Camera, rays: np.ndarray) -> np.ndarray | None:
-    """The traditional estimate: centre of the ellipse through the un-distorted rim, distorted pixels."""
+    """The traditional estimate: centre of the ellipse through the un-distorted rim, distorted pixels.
+
+    The fit runs as a compiled kernel (`_k_ellipse_centre`); the few cases its closed-form
+    eigen-solution leaves open (nearly repeated eigenvalues, an ambiguous ellipse condition, a
+    singular system) go through `fit_ellipse` instead.
+    """
+    rays = np.ascontiguousarray(rays, dtype=np.float64)
+    status, xy = _k_ellipse_centre(rays, camera.fx, camera.fy, camera.cx, camera.cy)
+    if status == _FALLBACK:
+        return _ellipse_centre_px_numpy(camera, rays)
+    if status != _OK:
+        return None
+    return camera.normalised_to_pixels(xy)[0]
+
+
+def _ellipse_centre_px_numpy(camera: Camera, rays: np.ndarray) -> np.ndarray | None:
+    """`ellipse_centre_px` through `fit_ellipse` and LAPACK."""
     xy = rays[:, :2] / rays[:, 2:3]
     pts = np.column_stack([camera.fx * xy[:, 0] + camera.cx, camera.fy * xy[:, 1] + camera.cy])
     conic = fit_ellipse(pts)
@@ -221,6 +314,135 @@ def ellipse_centre_px(camera: Camera, rays: np.ndarray) -> np.ndarray | None:
         return None
     cu, cv = ellipse_centre(conic)
     return camera.normalised_to_pixels(np.array([(cu - camera.cx) / camera.fx, (cv - camera.cy) / camera.fy]))[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_cubic_roots(c2, c1, c0):
+    """The three real roots of ``x^3 + c2 x^2 + c1 x + c0`` in descending order (trigonometric
+    form), or False where they are not all real."""
+    roots = np.empty(3)
+    shift = c2 / 3.0
+    p = c1 - c2 * shift
+    q = 2.0 * shift ** 3 - c1 * shift + c0
+    if not p < 0.0:
+        return roots, False
+    r = math.sqrt(-p / 3.0)
+    arg = _k_div(1.5 * q, p * r)
+    # |arg| a little above 1 is rounding at a double root; well above, a complex pair.
+    if not abs(arg) < 1.0 + 1e-9:
+        return roots, False
+    phi = math.acos(min(max(arg, -1.0), 1.0)) / 3.0
+    for k in range(3):
+        roots[k] = 2.0 * r * math.cos(phi - 2.0 * math.pi * k / 3.0) - shift
+    return roots, True
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_ellipse_centre(rays, fx, fy, cx, cy):
+    """`ellipse_centre_px` up to the distortion: the un-distorted normalised xy (2,) of the ellipse's
+    centre; status `_OK`, `_NO_ELLIPSE` (where `fit_ellipse` returns None) or `_FALLBACK`
+    (a case the closed-form eigen-solution does not settle: the caller runs the numpy path)."""
+    n = rays.shape[0]
+    out = np.full(2, np.nan)
+    pts = np.empty((n, 2))
+    mx = my = 0.0
+    for i in range(n):
+        if rays[i, 2] == 0.0:
+            return _FALLBACK, out
+        pts[i, 0] = fx * (rays[i, 0] / rays[i, 2]) + cx
+        pts[i, 1] = fy * (rays[i, 1] / rays[i, 2]) + cy
+        mx += pts[i, 0]
+        my += pts[i, 1]
+    if n == 0:
+        return _NO_ELLIPSE, out
+    mx /= n
+    my /= n
+    ss = 0.0
+    for i in range(n):
+        ss += (pts[i, 0] - mx) ** 2 + (pts[i, 1] - my) ** 2
+    scale = math.sqrt(ss / n)
+    if not scale > 0.0:
+        return _NO_ELLIPSE, out
+    # Scatter of [x^2, xy, y^2, x, y, 1] of the centred, scaled points.
+    s = np.zeros((6, 6))
+    row = np.empty(6)
+    for i in range(n):
+        x, y = (pts[i, 0] - mx) / scale, (pts[i, 1] - my) / scale
+        row[0], row[1], row[2], row[3], row[4], row[5] = x * x, x * y, y * y, x, y, 1.0
+        for a in range(6):
+            for b in range(a, 6):
+                s[a, b] += row[a] * row[b]
+    for a in range(6):
+        for b in range(a):
+            s[a, b] = s[b, a]
+    # Points (nearly) on a line make [x, y, 1] rank-deficient (the centred moments' correlation
+    # near 1): left to LAPACK, as is any exactly singular system.
+    if not s[3, 3] * s[4, 4] - s[3, 4] * s[3, 4] > 1e-10 * s[3, 3] * s[4, 4]:
+        return _FALLBACK, out
+    t, ok = _k_solve(s[3:, 3:].copy(), s[:3, 3:].T.copy())
+    if not ok:
+        return _FALLBACK, out
+    t = -t
+    m = s[:3, :3].copy()
+    for a in range(3):
+        for b in range(3):
+            for k in range(3):
+                m[a, b] += s[a, 3 + k] * t[k, b]
+    # Halir and Flusser's reduced 3x3 eigenproblem; its eigenvalues are real (m is positive
+    # semi-definite), found in closed form, the eigenvector as the largest cross product of two rows.
+    mm = np.empty((3, 3))
+    mm[0], mm[1], mm[2] = m[2] / 2, -m[1], m[0] / 2
+    c2 = -(mm[0, 0] + mm[1, 1] + mm[2, 2])
+    c1 = (mm[0, 0] * mm[1, 1] - mm[0, 1] * mm[1, 0] + mm[0, 0] * mm[2, 2] - mm[0, 2] * mm[2, 0]
+          + mm[1, 1] * mm[2, 2] - mm[1, 2] * mm[2, 1])
+    c0 = -(mm[0, 0] * (mm[1, 1] * mm[2, 2] - mm[1, 2] * mm[2, 1])
+           - mm[0, 1] * (mm[1, 0] * mm[2, 2] - mm[1, 2] * mm[2, 0])
+           + mm[0, 2] * (mm[1, 0] * mm[2, 1] - mm[1, 1] * mm[2, 0]))
+    roots, ok = _k_cubic_roots(c2, c1, c0)
+    if not ok:
+        return _FALLBACK, out
+    size = 0.0
+    for a in range(3):
+        for b in range(3):
+            size = max(size, abs(mm[a, b]))
+    # With m positive semi-definite exactly one eigenvector meets the ellipse condition
+    # 4 a c - b^2 > 0, that of the one eigenvalue >= 0 (a^T m a = lambda (4 a c - b^2)): the largest.
+    # Taken where that is unambiguous (the others clearly negative); the other cases (near-degenerate
+    # point sets) are left to LAPACK.
+    if not (roots[1] < -1e-6 * size and roots[2] <= roots[1] and roots[0] >= roots[1]):
+        return _FALLBACK, out
+    b = mm.copy()
+    for a in range(3):
+        b[a, a] -= roots[0]
+    best = -1.0
+    v0 = v1 = v2 = 0.0
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        w0 = b[i, 1] * b[j, 2] - b[i, 2] * b[j, 1]
+        w1 = b[i, 2] * b[j, 0] - b[i, 0] * b[j, 2]
+        w2 = b[i, 0] * b[j, 1] - b[i, 1] * b[j, 0]
+        length = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        if length > best:
+            best, v0, v1, v2 = length, w0, w1, w2
+    if not best > 1e-6 * size * size:
+        return _FALLBACK, out
+    chosen = np.array([v0 / best, v1 / best, v2 / best])
+    if not 4.0 * chosen[0] * chosen[2] - chosen[1] ** 2 > 1e-9:
+        return _FALLBACK, out
+    a, b_, c = chosen[0], chosen[1], chosen[2]
+    d = t[0, 0] * a + t[0, 1] * b_ + t[0, 2] * c
+    e = t[1, 0] * a + t[1, 1] * b_ + t[1, 2] * c
+    # Undo the normalisation: substitute p = (q - mean) / scale.
+    s2 = scale ** 2
+    ca, cb, cc = _k_div(a, s2), _k_div(b_, s2), _k_div(c, s2)
+    cd = d / scale - 2 * ca * mx - cb * my
+    ce = e / scale - 2 * cc * my - cb * mx
+    det = 4.0 * ca * cc - cb * cb
+    if det == 0.0:
+        return _FALLBACK, out
+    cu = (-cd * 2.0 * cc + ce * cb) / det
+    cv = (-ce * 2.0 * ca + cd * cb) / det
+    out[0], out[1] = (cu - cx) / fx, (cv - cy) / fy
+    return _OK, out
 
 
 # ------------------------------------------------------------------ the paper
@@ -272,59 +494,272 @@ def fit_cone_nonlinear(camera: Camera, rays: np.ndarray) -> CentreFit | FitFailu
 
 
 # --------------------------------------------------------------- the project's
-def _plane_fit(rays: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Total least-squares plane ``n . u = d`` through unit-ray tips; returns n, d and a conditioning ratio."""
-    mean = rays.mean(axis=0)
-    _, sv, vt = np.linalg.svd(rays - mean, full_matrices=False)
-    n = vt[2]
-    if n @ mean < 0:
-        n = -n
-    return n, float(n @ mean), float(sv[1] / sv[0]) if sv[0] > 0 else 0.0
+@numba.njit(cache=True, nogil=True)
+def _k_basis(a0, a1, a2):
+    """`_basis` on scalars: e1 and e2 as six floats."""
+    h0, h1 = (1.0, 0.0) if abs(a0) < 0.9 else (0.0, 1.0)
+    b0 = a1 * 0.0 - a2 * h1
+    b1 = a2 * h0 - a0 * 0.0
+    b2 = a0 * h1 - a1 * h0
+    s = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    b0, b1, b2 = _k_div(b0, s), _k_div(b1, s), _k_div(b2, s)
+    return b0, b1, b2, a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
-def _gauss_newton(rays: np.ndarray, axis: np.ndarray, half: float, weights: np.ndarray | None = None,
-                  iterations: int = 20) -> tuple[np.ndarray, float, np.ndarray]:
-    """(Weighted) least squares of angular residuals over (axis on the sphere, half-angle), unit rays."""
-    jtj = np.eye(3)
-    jac = np.empty((len(rays), 3))
-    jac[:, 2] = -1.0
-    for _ in range(iterations):
-        e1, e2 = _basis(axis)
-        sin, cos = _sin_cos(axis, rays)
-        r = np.arctan2(sin, cos) - half
-        # d(angle)/d(axis + alpha e) = -(u . e) / sin(angle)
-        np.divide(rays @ np.column_stack([e1, e2]), -np.maximum(sin, 1e-12)[:, None], out=jac[:, :2])
-        jw = jac if weights is None else jac * weights[:, None]
-        jtj = jw.T @ jac
-        step = np.linalg.solve(jtj, -(r @ jw))
-        axis = axis + step[0] * e1 + step[1] * e2
-        axis /= np.sqrt(axis @ axis)
-        half += step[2]
-        if np.max(np.abs(step)) < 1e-15:
+@numba.njit(cache=True, nogil=True)
+def _k_sin_cos(rays, i, a0, a1, a2):
+    """`_sin_cos` of ray ``i``: |u| sin and |u| cos of its angle to the unit axis (a0, a1, a2)."""
+    u0, u1, u2 = rays[i, 0], rays[i, 1], rays[i, 2]
+    c = u0 * a0 + u1 * a1 + u2 * a2
+    x0, x1, x2 = u0 - c * a0, u1 - c * a1, u2 - c * a2
+    return math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), c
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_angle_minus(s, c, cos_h, sin_h, half):
+    """``atan2(s, c) - half``, the angle residual of a ray from its (|u| sin, |u| cos) to the axis,
+    with ``cos_h, sin_h`` those of ``half``.
+
+    Near the cone (within 1e-3 rad), as the difference's own small angle from four terms of atan's
+    series (truncation below 1e-27 rad), as precise as atan2 and much cheaper; elsewhere the plain
+    difference.
+    """
+    y = s * cos_h - c * sin_h
+    x = c * cos_h + s * sin_h
+    if x > 0.0 and abs(y) < 1e-3 * x:
+        z = y / x
+        z2 = z * z
+        return z * (1.0 - z2 * (1.0 / 3.0 - z2 * (0.2 - z2 * (1.0 / 7.0))))
+    return math.atan2(s, c) - half
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_consensus(rays, axis, half, f, tol2, out):
+    """Rays whose angle to the cone, times ``f``, is within ``sqrt(tol2)``, into ``out``; returns
+    their count.
+
+    The test is ``(angle - half)^2 f^2 < tol2``; the signs of sin(angle - lo) and sin(hi - angle)
+    (lo, hi = half -+ the tolerance) settle it without an arctangent except within rounding of
+    the bounds.
+    """
+    a0, a1, a2 = axis[0], axis[1], axis[2]
+    delta = math.sqrt(tol2) / f
+    lo, hi = half - delta, half + delta
+    quick = lo > 0.0 and hi < 0.5 * math.pi
+    cos_lo, sin_lo, cos_hi, sin_hi = math.cos(lo), math.sin(lo), math.cos(hi), math.sin(hi)
+    count = 0
+    for i in range(rays.shape[0]):
+        s, c = _k_sin_cos(rays, i, a0, a1, a2)
+        above_lo = s * cos_lo - c * sin_lo
+        below_hi = c * sin_hi - s * cos_hi
+        if quick and above_lo > 1e-13 and below_hi > 1e-13:
+            inside = True
+        elif quick and (above_lo < -1e-13 or below_hi < -1e-13):
+            inside = False
+        else:
+            inside = (math.atan2(s, c) - half) ** 2 * f * f < tol2
+        out[i] = inside
+        count += inside
+    return count
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_select(values, m, k):
+    """Wirth's selection: reorders ``values[:m]`` so that ``values[k]`` is the k-th smallest and
+    nothing before it is larger; returns it."""
+    lo, hi = 0, m - 1
+    while lo < hi:
+        x = values[k]
+        i, j = lo, hi
+        while True:
+            while values[i] < x:
+                i += 1
+            while x < values[j]:
+                j -= 1
+            if i <= j:
+                values[i], values[j] = values[j], values[i]
+                i += 1
+                j -= 1
+            if i > j:
+                break
+        if j < k:
+            lo = i
+        if k < i:
+            hi = j
+    return values[k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_middle(values, m, k, odd):
+    """``0.5 * (x_(k-1) + x_k)`` of ``values[:m]`` sorted, or ``x_k`` if ``odd`` (reordered in place)."""
+    upper = _k_select(values, m, k)
+    if odd:
+        return 0.5 * (upper + upper)
+    lower = values[0]
+    for i in range(1, k):
+        if values[i] > lower:
+            lower = values[i]
+    return 0.5 * (lower + upper)
+
+
+# Half-width, relative, of the bracket around a guessed median that `_k_median` tries first.
+_MEDIAN_BRACKET = 0.02
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_median(values, m, guess, spare):
+    """Median of ``values[:m]`` (reordered in place), as np.median gives it.
+
+    With a ``guess`` (the previous iteration's median), one pass counts the values below a narrow
+    bracket around it and gathers those inside into ``spare``; where the middle ranks fall inside,
+    the selection runs on those few (the same order statistics, exactly), else on all.
+    """
+    k = m // 2
+    if guess > 0.0:
+        lo, hi = guess * (1.0 - _MEDIAN_BRACKET), guess * (1.0 + _MEDIAN_BRACKET)
+        below = count = 0
+        for i in range(m):
+            v = values[i]
+            if v < lo:
+                below += 1
+            elif v <= hi:
+                spare[count] = v
+                count += 1
+        if below <= (m - 1) // 2 and k < below + count:
+            return _k_middle(spare, count, k - below, m % 2)
+    return _k_middle(values, m, k, m % 2)
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_check_rays(rays, full):
+    """Rays finite; with ``full``, the input checks of `fit_centre` as well: rays forward, and the
+    un-distorted points not on a line (by the singular-value ratio the SVD of the points gives)."""
+    n = rays.shape[0]
+    if full:
+        for i in range(n):
+            if rays[i, 2] <= 0.0:
+                return _NOT_FORWARD
+    for i in range(n):
+        if not (np.isfinite(rays[i, 0]) and np.isfinite(rays[i, 1]) and np.isfinite(rays[i, 2])):
+            return _NOT_FINITE
+    if not full:
+        return _OK
+    mx = my = 0.0
+    for i in range(n):
+        mx += rays[i, 0] / rays[i, 2]
+        my += rays[i, 1] / rays[i, 2]
+    mx /= n
+    my /= n
+    sxx = sxy = syy = 0.0
+    for i in range(n):
+        dx, dy = rays[i, 0] / rays[i, 2] - mx, rays[i, 1] / rays[i, 2] - my
+        sxx += dx * dx
+        sxy += dx * dy
+        syy += dy * dy
+    big = 0.5 * (sxx + syy + math.sqrt((sxx - syy) ** 2 + 4.0 * sxy * sxy))
+    # The smaller eigenvalue as det / big: no cancellation for nearly collinear points.
+    small = (sxx * syy - sxy * sxy) / big if big > 0.0 else 0.0
+    if not math.sqrt(max(small, 0.0)) > MIN_SPREAD_RATIO * math.sqrt(big):
+        return _ON_A_LINE
+    return _OK
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_plane_fit(rays):
+    """Total least-squares plane ``n . u = d`` through the unit-ray tips, ``n . mean >= 0``; returns
+    n (3,), d and a conditioning ratio, the singular values' sv[1] / sv[0].
+
+    The eigenvectors of the 3x3 scatter rather than an SVD of the (N, 3) tips: on rims the normal
+    agrees with the SVD's to ~1e-15 (~1e-13 on a 15-degree arc, where the eigenvalue gap narrows),
+    and it only picks the start of the reweighting, whose end point does not depend on it.
+    """
+    n = rays.shape[0]
+    mean = np.zeros(3)
+    for i in range(n):
+        for k in range(3):
+            mean[k] += rays[i, k]
+    mean /= n
+    scatter = np.zeros((3, 3))
+    for i in range(n):
+        d0, d1, d2 = rays[i, 0] - mean[0], rays[i, 1] - mean[1], rays[i, 2] - mean[2]
+        scatter[0, 0] += d0 * d0
+        scatter[0, 1] += d0 * d1
+        scatter[0, 2] += d0 * d2
+        scatter[1, 1] += d1 * d1
+        scatter[1, 2] += d1 * d2
+        scatter[2, 2] += d2 * d2
+    scatter[1, 0], scatter[2, 0], scatter[2, 1] = scatter[0, 1], scatter[0, 2], scatter[1, 2]
+    values, vectors = np.linalg.eigh(scatter)
+    normal = vectors[:, 0].copy()
+    d = normal[0] * mean[0] + normal[1] * mean[1] + normal[2] * mean[2]
+    if d < 0.0:
+        normal = -normal
+        d = -d
+    sv0, sv1 = math.sqrt(max(values[2], 0.0)), math.sqrt(max(values[1], 0.0))
+    return normal, d, sv1 / sv0 if sv0 > 0.0 else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_ransac(rays, n0, d0, f, tol2, samples, consensus):
+    """Best cone by truncated squared residual over the plane fit of all rays (n0, d0) and 3-ray
+    samples, drawn index triples (iterations, 3); returns the axis, the half-angle and whether a
+    cone was found, and leaves the rays within tolerance of it in ``consensus``."""
+    n = rays.shape[0]
+    best_axis, best_half = n0.copy(), math.acos(min(max(d0, -1.0), 1.0))
+    best_score = np.inf
+    if best_half < MAX_HALF_ANGLE_RAD:
+        best_score = 0.0
+        for i in range(n):
+            s, c = _k_sin_cos(rays, i, best_axis[0], best_axis[1], best_axis[2])
+            best_score += min((math.atan2(s, c) - best_half) ** 2 * f * f, tol2)
+    # The plane through three unit rays has normal (u_j - u_i) x (u_k - u_i); the first sample of
+    # least truncated score wins, as np.argmin picks it (a NaN score stops the search as it would).
+    sample_axis = np.zeros(3)
+    sample_half = sample_score = np.inf
+    for t in range(samples.shape[0]):
+        i, j, k = samples[t, 0], samples[t, 1], samples[t, 2]
+        if i == j or j == k or i == k:
+            continue
+        p0, p1, p2 = rays[j, 0] - rays[i, 0], rays[j, 1] - rays[i, 1], rays[j, 2] - rays[i, 2]
+        q0, q1, q2 = rays[k, 0] - rays[i, 0], rays[k, 1] - rays[i, 1], rays[k, 2] - rays[i, 2]
+        m0, m1, m2 = p1 * q2 - p2 * q1, p2 * q0 - p0 * q2, p0 * q1 - p1 * q0
+        norm = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+        if not norm > 1e-18:
+            continue
+        m0, m1, m2 = m0 / norm, m1 / norm, m2 / norm
+        d = m0 * rays[i, 0] + m1 * rays[i, 1] + m2 * rays[i, 2]
+        if d < 0.0:
+            m0, m1, m2 = -m0, -m1, -m2
+        d = abs(d)
+        half = math.acos(min(max(d, -1.0), 1.0))
+        # Only cones a sphere can make: straight edges (occluders) give half-angles near 90 deg.
+        if not half < MAX_HALF_ANGLE_RAD:
+            continue
+        # Angular residuals to first order, (cos(theta) - u . a) / sin(theta).
+        scale = _k_div(f, math.sin(half))
+        score = 0.0
+        for r in range(n):
+            res = (d - (rays[r, 0] * m0 + rays[r, 1] * m1 + rays[r, 2] * m2)) * scale
+            score += min(res * res, tol2)
+        if score != score:
+            sample_score = np.nan
             break
-    return axis, half, jtj
+        if score < sample_score:
+            sample_axis[0], sample_axis[1], sample_axis[2] = m0, m1, m2
+            sample_half, sample_score = half, score
+    if sample_score < best_score:
+        best_axis, best_half, best_score = sample_axis, sample_half, sample_score
+    if not np.isfinite(best_score):
+        return best_axis, best_half, False
+    _k_consensus(rays, best_axis, best_half, f, tol2, consensus)
+    return best_axis, best_half, True
 
 
-def _tukey_weights(r_px: np.ndarray, consensus: np.ndarray, inlier_floor_px: float) -> np.ndarray:
-    """Tukey biweights of residuals, with the scale from the robust sigma of the current consensus."""
-    sigma = max(1.4826 * _median(np.abs(r_px[consensus])), 1e-4)
-    w = r_px * (1.0 / max(4.685 * sigma, inlier_floor_px))
-    np.square(w, out=w)
-    np.subtract(1.0, w, out=w)
-    np.maximum(w, 0.0, out=w)
-    return np.square(w, out=w)
-
-
-def _median(values: np.ndarray) -> float:
-    n = values.size
-    part = np.partition(values, [(n - 1) // 2, n // 2])
-    return 0.5 * (float(part[(n - 1) // 2]) + float(part[n // 2]))
-
-
-def _irls(rays: np.ndarray, consensus: np.ndarray, focal_px: float,
-          inlier_floor_px: float) -> tuple[np.ndarray, float, np.ndarray] | None:
-    """Tukey-weighted cone fit from a consensus set, iterated to its fixed point; returns axis,
-    half-angle and the final consensus (the weights' support).
+@numba.njit(cache=True, nogil=True)
+def _k_irls(rays, consensus, f, inlier_floor_px):
+    """Tukey-weighted cone fit from a consensus set (N,) of bool, iterated to its fixed point;
+    returns status, axis, half-angle and the last median absolute residual (px), and leaves the
+    final consensus (the weights' support) in ``consensus``.
 
     The cone is the plane ``q . u = 1`` through the unit-ray tips (``q = a / cos(theta)``), so each
     weighted step is a 3x3 linear solve; its residual ``q . u - 1`` is the angular one times
@@ -334,39 +769,295 @@ def _irls(rays: np.ndarray, consensus: np.ndarray, focal_px: float,
     the iterations stays frozen for the scale, so a point hovering at the edge of the support cannot
     make the result depend on the iteration count).
     """
-    inside = rays[consensus]
-    q = np.linalg.solve(inside.T @ inside, inside.sum(axis=0))
+    n = rays.shape[0]
+    axis = np.full(3, np.nan)
+    normal = np.zeros((3, 3))
+    rhs = np.zeros((3, 1))
+    for i in range(n):
+        if consensus[i]:
+            for a in range(3):
+                rhs[a, 0] += rays[i, a]
+                for b in range(3):
+                    normal[a, b] += rays[i, a] * rays[i, b]
+    sol, ok = _k_solve(normal, rhs)
+    if not ok:
+        return _SINGULAR, axis, np.nan, np.nan
+    q0, q1, q2 = sol[0, 0], sol[1, 0], sol[2, 0]
     # In a frame whose z is near the axis the 3x3 systems are near diagonal, so the fixed point is
     # found to rounding rather than to the ~1e-12 of the raw normal equations.
-    e1, e2 = _basis(_unit(q))
-    rotation = np.array([e1, e2, _unit(q)])
-    local = rays @ rotation.T
-    q = rotation @ q
-    # [u | 1] so that one product gives both sides of the weighted normal equations.
-    extended = np.hstack([local, np.ones((len(local), 1))])
-    across = float(np.sqrt(np.max(local[:, 0] ** 2 + local[:, 1] ** 2)))
+    qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+    z0, z1, z2 = _k_div(q0, qn), _k_div(q1, qn), _k_div(q2, qn)
+    rotation = np.empty((3, 3))
+    rotation[0, 0], rotation[0, 1], rotation[0, 2], rotation[1, 0], rotation[1, 1], rotation[1, 2] = \
+        _k_basis(z0, z1, z2)
+    rotation[2, 0], rotation[2, 1], rotation[2, 2] = z0, z1, z2
+    local = np.empty((n, 3))
+    across2 = 0.0
+    for i in range(n):
+        for a in range(3):
+            local[i, a] = rays[i, 0] * rotation[a, 0] + rays[i, 1] * rotation[a, 1] + rays[i, 2] * rotation[a, 2]
+        across2 = max(across2, local[i, 0] ** 2 + local[i, 1] ** 2)
+    across = math.sqrt(across2)
+    q = np.empty(3)
+    for a in range(3):
+        q[a] = rotation[a, 0] * q0 + rotation[a, 1] * q1 + rotation[a, 2] * q2
+    r_px = np.empty(n)
+    scratch = np.empty(n)
+    spare = np.empty(n)
+    support = np.empty(n, dtype=np.bool_)
+    median = np.nan
     for it in range(_IRLS_ITERATIONS):
-        px_per_unit = focal_px / np.sqrt(max(q @ q - 1.0, 1e-30))
-        r_px = (local @ q - 1.0) * -px_per_unit
-        w = _tukey_weights(r_px, consensus, inlier_floor_px)
-        support = w > 0
-        if np.count_nonzero(support) < MIN_EDGE_POINTS:
-            return None
-        normal = (local.T * w) @ extended
-        q_new = np.linalg.solve(normal[:, :3], normal[:, 3])
+        px_per_unit = f / math.sqrt(max(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] - 1.0, 1e-30))
+        m = 0
+        for i in range(n):
+            r_px[i] = (local[i, 0] * q[0] + local[i, 1] * q[1] + local[i, 2] * q[2] - 1.0) * -px_per_unit
+            if consensus[i]:
+                scratch[m] = abs(r_px[i])
+                m += 1
+        # Tukey biweights, the scale from the robust sigma of the current consensus; the weighted
+        # normal equations of the rays they support, in the same pass.
+        median = _k_median(scratch, m, median, spare)
+        sigma = max(1.4826 * median, 1e-4)
+        inv_c = 1.0 / max(4.685 * sigma, inlier_floor_px)
+        count = 0
+        same = True
+        n00 = n01 = n02 = n11 = n12 = n22 = b0 = b1 = b2 = 0.0
+        for i in range(n):
+            t = r_px[i] * inv_c
+            t = max(1.0 - t * t, 0.0)
+            w = t * t
+            inside = w > 0.0
+            support[i] = inside
+            same &= inside == consensus[i]
+            if inside:
+                count += 1
+                l0, l1, l2 = local[i, 0], local[i, 1], local[i, 2]
+                w0, w1, w2 = l0 * w, l1 * w, l2 * w
+                n00 += w0 * l0
+                n01 += w0 * l1
+                n02 += w0 * l2
+                n11 += w1 * l1
+                n12 += w1 * l2
+                n22 += w2 * l2
+                b0 += w0
+                b1 += w1
+                b2 += w2
+        if count < MIN_EDGE_POINTS:
+            return _TOO_FEW_AGREE, axis, np.nan, np.nan
+        normal[0, 0], normal[0, 1], normal[0, 2] = n00, n01, n02
+        normal[1, 0], normal[1, 1], normal[1, 2] = n01, n11, n12
+        normal[2, 0], normal[2, 1], normal[2, 2] = n02, n12, n22
+        rhs[0, 0], rhs[1, 0], rhs[2, 0] = b0, b1, b2
+        sol, ok = _k_solve(normal, rhs)
+        if not ok:
+            return _SINGULAR, axis, np.nan, np.nan
         # |u . dq| <= |u_xy| |dq_xy| + |dq_z|: a bound on how far any residual moved, px.
-        dq = q_new - q
-        moved_px = (across * float(np.hypot(dq[0], dq[1])) + abs(float(dq[2]))) * px_per_unit
-        q = q_new
+        moved_px = (across * math.hypot(sol[0, 0] - q[0], sol[1, 0] - q[1]) + abs(sol[2, 0] - q[2])) * px_per_unit
+        q[0], q[1], q[2] = sol[0, 0], sol[1, 0], sol[2, 0]
         frozen = it >= _IRLS_ITERATIONS // 2
-        if (frozen or np.array_equal(support, consensus)) and moved_px <= _IRLS_TOL_PX:
+        if (frozen or same) and moved_px <= _IRLS_TOL_PX:
             break
         if not frozen:
-            consensus = support
-    norm = np.linalg.norm(q)
+            consensus[:] = support
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
     if not norm > 1.0:
-        return None
-    return rotation.T @ q / norm, float(np.arccos(1.0 / norm)), consensus
+        return _TOO_FEW_AGREE, axis, np.nan, np.nan
+    for a in range(3):
+        axis[a] = (rotation[0, a] * q[0] + rotation[1, a] * q[1] + rotation[2, a] * q[2]) / norm
+    return _OK, axis, math.acos(1.0 / norm), median
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_gauss_newton(rays, axis, half, iterations):
+    """Least squares of the angular residuals over (axis on the sphere, half-angle), unit rays;
+    returns success, axis, half-angle, J^T J (3, 3) of the last step and the sum of squared
+    residuals at the end point."""
+    a0, a1, a2 = axis[0], axis[1], axis[2]
+    jtj = np.eye(3)
+    grad = np.zeros((3, 1))
+    ssr = np.nan
+    converged = False
+    for _ in range(iterations):
+        e10, e11, e12, e20, e21, e22 = _k_basis(a0, a1, a2)
+        cos_h, sin_h = math.cos(half), math.sin(half)
+        m00 = m01 = m02 = m11 = m12 = g0 = g1 = g2 = ssr = 0.0
+        for i in range(rays.shape[0]):
+            s, c = _k_sin_cos(rays, i, a0, a1, a2)
+            # The residual as in `_k_angle_minus`, and d(angle)/d(axis + alpha e) = -(u . e) / sin(angle),
+            # from one division.
+            sin = max(s, 1e-12)
+            y = s * cos_h - c * sin_h
+            x = c * cos_h + s * sin_h
+            xs = x * sin
+            if xs > 0.0 and abs(y) < 1e-3 * x:
+                inv = 1.0 / xs
+                z = y * sin * inv
+                z2 = z * z
+                r = z * (1.0 - z2 * (1.0 / 3.0 - z2 * (0.2 - z2 * (1.0 / 7.0))))
+                inv_sin = -x * inv
+            else:
+                r = math.atan2(s, c) - half
+                inv_sin = -1.0 / sin
+            j0 = (rays[i, 0] * e10 + rays[i, 1] * e11 + rays[i, 2] * e12) * inv_sin
+            j1 = (rays[i, 0] * e20 + rays[i, 1] * e21 + rays[i, 2] * e22) * inv_sin
+            m00 += j0 * j0
+            m01 += j0 * j1
+            m02 -= j0
+            m11 += j1 * j1
+            m12 -= j1
+            g0 -= r * j0
+            g1 -= r * j1
+            g2 += r
+            ssr += r * r
+        jtj[0, 0], jtj[0, 1], jtj[0, 2] = m00, m01, m02
+        jtj[1, 0], jtj[1, 1], jtj[1, 2] = m01, m11, m12
+        jtj[2, 0], jtj[2, 1], jtj[2, 2] = m02, m12, float(rays.shape[0])
+        grad[0, 0], grad[1, 0], grad[2, 0] = g0, g1, g2
+        step, ok = _k_solve(jtj, grad)
+        if not ok:
+            return False, axis, half, jtj, ssr
+        b0 = a0 + step[0, 0] * e10 + step[1, 0] * e20
+        b1 = a1 + step[0, 0] * e11 + step[1, 0] * e21
+        b2 = a2 + step[0, 0] * e12 + step[1, 0] * e22
+        norm = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+        a0, a1, a2 = _k_div(b0, norm), _k_div(b1, norm), _k_div(b2, norm)
+        half += step[2, 0]
+        if max(abs(step[0, 0]), abs(step[1, 0]), abs(step[2, 0])) < 1e-15:
+            # The residuals moved with the last step, their sum of squares by |J step|^2 only
+            # (second order in a step below 1e-15 rad): it stands.
+            converged = True
+            break
+    if not converged:
+        cos_h, sin_h = math.cos(half), math.sin(half)
+        ssr = 0.0
+        for i in range(rays.shape[0]):
+            s, c = _k_sin_cos(rays, i, a0, a1, a2)
+            ssr += _k_angle_minus(s, c, cos_h, sin_h, half) ** 2
+    out = np.empty(3)
+    out[0], out[1], out[2] = a0, a1, a2
+    return True, out, half, jtj, ssr
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_fit_cone_robust(rays, f, checks, seed_axis, seed_half, use_seed, sampled, samples, inlier_floor_px,
+                       outlier_px):
+    """The whole numeric path of `fit_cone_robust`.
+
+    Returns status, unit axis (3,), half-angle, its standard deviation, inliers (N,), the RMS
+    residual (px), the axis' image xy (2,) in normalised coordinates and its covariance (2, 2).
+    ``samples`` are RANSAC's index triples (iterations, 3); unless ``sampled``, status
+    `_NEED_RANSAC` asks for them where RANSAC is needed. With ``checks``, the input checks of
+    `fit_centre` come first (`_k_check_rays`).
+    """
+    n = rays.shape[0]
+    status = _k_check_rays(rays, checks)
+    if status != _OK:
+        return _k_failed(status, n)
+    tol2 = outlier_px ** 2
+    n0, d0, cond = _k_plane_fit(rays)
+    if cond < 1e-3:
+        return _k_failed(_CONE_ON_A_LINE, n)
+    # Starts for the reweighting, cheapest first: the plane through all ray tips (enough for a
+    # clean rim), a predicted cone, then RANSAC. Each must agree with most rays to be taken.
+    consensus = np.zeros(n, dtype=np.bool_)
+    started = False
+    half = math.acos(min(max(d0, -1.0), 1.0))
+    if half < MAX_HALF_ANGLE_RAD:
+        started = _k_consensus(rays, n0, half, f, tol2, consensus) >= START_CONSENSUS_FRACTION * n
+    if not started and use_seed:
+        norm = math.sqrt(seed_axis[0] ** 2 + seed_axis[1] ** 2 + seed_axis[2] ** 2)
+        axis = np.empty(3)
+        for k in range(3):
+            axis[k] = _k_div(seed_axis[k], norm)
+        if seed_half < MAX_HALF_ANGLE_RAD:
+            started = _k_consensus(rays, axis, seed_half, f, tol2, consensus) >= START_CONSENSUS_FRACTION * n
+    if not started:
+        if not sampled:
+            return _k_failed(_NEED_RANSAC, n)
+        _, _, found = _k_ransac(rays, n0, d0, f, tol2, samples, consensus)
+        if not found:
+            return _k_failed(_NO_CONE, n)
+    if consensus.sum() < MIN_EDGE_POINTS:
+        return _k_failed(_NO_RIM, n)
+    status, axis, half, median = _k_irls(rays, consensus, f, inlier_floor_px)
+    if status != _OK:
+        return _k_failed(status, n)
+    # Least squares on the inliers, with the exact angular residuals.
+    r_px = np.empty(n)
+    scratch = np.empty(n)
+    r_spare = np.empty(n)
+    m = 0
+    inliers = np.zeros(n, dtype=np.bool_)
+    cos_h, sin_h = math.cos(half), math.sin(half)
+    for i in range(n):
+        s, c = _k_sin_cos(rays, i, axis[0], axis[1], axis[2])
+        r_px[i] = _k_angle_minus(s, c, cos_h, sin_h, half) * f
+        if consensus[i]:
+            scratch[m] = abs(r_px[i])
+            m += 1
+    # The angular residuals differ from the reweighting's algebraic ones only to second order.
+    sigma = max(1.4826 * _k_median(scratch, m, median, r_spare), 1e-4)
+    bound = max(3.5 * sigma, inlier_floor_px)
+    m = 0
+    for i in range(n):
+        inliers[i] = abs(r_px[i]) < bound
+        m += inliers[i]
+    if m < MIN_EDGE_POINTS:
+        return _k_failed(_TOO_FEW_AGREE, n)
+    kept = np.empty((m, 3))
+    m = 0
+    for i in range(n):
+        if inliers[i]:
+            kept[m, 0], kept[m, 1], kept[m, 2] = rays[i, 0], rays[i, 1], rays[i, 2]
+            m += 1
+    ok, axis, half, jtj, ssr = _k_gauss_newton(kept, axis, half, 20)
+    if not ok:
+        return _k_failed(_SINGULAR, n)
+    inverse, ok = _k_solve(jtj, np.eye(3))
+    if not ok:
+        return _k_failed(_SINGULAR, n)
+    dof = max(m - 3, 1)
+    cov = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            cov[a, b] = inverse[a, b] * ssr / dof
+    # What `_result` derives from the cone: the unit axis, its image, the RMS residual and the
+    # perspective division's Jacobian along the tangent basis.
+    norm = math.sqrt(axis[0] ** 2 + axis[1] ** 2 + axis[2] ** 2)
+    a0, a1, a2 = _k_div(axis[0], norm), _k_div(axis[1], norm), _k_div(axis[2], norm)
+    axis[0], axis[1], axis[2] = a0, a1, a2
+    xy = np.empty(2)
+    xy[0], xy[1] = _k_div(a0, a2), _k_div(a1, a2)
+    rms = math.sqrt(ssr / m) * f
+    e10, e11, e12, e20, e21, e22 = _k_basis(a0, a1, a2)
+    inv_z, dx, dy = _k_div(1.0, a2), _k_div(-a0, a2 * a2), _k_div(-a1, a2 * a2)
+    j_xy = np.empty((2, 2))
+    j_xy[0, 0], j_xy[0, 1] = inv_z * e10 + dx * e12, inv_z * e20 + dx * e22
+    j_xy[1, 0], j_xy[1, 1] = inv_z * e11 + dy * e12, inv_z * e21 + dy * e22
+    return _OK, axis, half, math.sqrt(cov[2, 2]), inliers, rms, xy, _k_sandwich(j_xy, cov)
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_failed(status, n):
+    """What `_k_fit_cone_robust` returns for a fit not made."""
+    return status, np.full(3, np.nan), np.nan, np.nan, np.zeros(n, dtype=np.bool_), np.nan, np.full(2, np.nan), \
+        np.full((2, 2), np.nan)
+
+
+@numba.njit(cache=True, nogil=True)
+def _k_sandwich(j, cov):
+    """``j @ cov[:2, :2] @ j.T`` for a 2x2 ``j``."""
+    jc = np.zeros((2, 2))
+    for a in range(2):
+        for b in range(2):
+            for k in range(2):
+                jc[a, b] += j[a, k] * cov[k, b]
+    out = np.zeros((2, 2))
+    for a in range(2):
+        for b in range(2):
+            for k in range(2):
+                out[a, b] += jc[a, k] * j[b, k]
+    return out
 
 
 _IRLS_ITERATIONS = 60
@@ -406,85 +1097,64 @@ def fit_cone_robust(camera: Camera, rays: np.ndarray, *, rng: np.random.Generato
     `START_CONSENSUS_FRACTION` of the rays lie within ``outlier_px`` of it (a
     clean rim), else from ``seed`` on the same condition, else from RANSAC; it
     then runs to its fixed point, which is the same from any of these starts.
+    The numerics are one compiled kernel (`_k_fit_cone_robust`); the RANSAC
+    samples are drawn from ``rng`` only when RANSAC is needed, all at once as
+    ``rng.integers(0, N, size=(ransac_iterations, 3))``.
     """
+    rays = np.ascontiguousarray(rays, dtype=np.float64)
+    if rays.ndim != 2 or rays.shape[1] != 3:
+        raise ValueError(f"rays must have shape (N, 3), got {rays.shape}")
+    if len(rays) < MIN_EDGE_POINTS:
+        return FitFailure("best", f"too few edge points ({len(rays)} < {MIN_EDGE_POINTS})")
+    return _fit_cone_robust(camera, rays, rng, seed, ransac_iterations, inlier_floor_px, outlier_px, False)
+
+
+# `fit_centre` calls `_fit_cone_robust` with the defaults of `fit_cone_robust`.
+_ROBUST_DEFAULTS = tuple(fit_cone_robust.__kwdefaults__[k]
+                         for k in ("ransac_iterations", "inlier_floor_px", "outlier_px"))
+
+
+def _fit_cone_robust(camera: Camera, rays: np.ndarray, rng: np.random.Generator | None,
+                     seed: tuple[np.ndarray, float] | None, ransac_iterations: int, inlier_floor_px: float,
+                     outlier_px: float, checks: bool) -> CentreFit | FitFailure:
+    """`fit_cone_robust` on contiguous rays (N >= `MIN_EDGE_POINTS`, 3); with ``checks``, the
+    kernel runs the input checks of `fit_centre` too (one call instead of two)."""
     n = len(rays)
-    if n < MIN_EDGE_POINTS:
-        return FitFailure("best", f"too few edge points ({n} < {MIN_EDGE_POINTS})")
     f = camera.focal_px
-    tol2 = outlier_px**2
-    n0, d0, cond = _plane_fit(rays)
-    if cond < 1e-3:
-        return FitFailure("best", "edge points lie on a line: no cone through them")
-    # Starts for the reweighting, cheapest first: the plane through all ray tips (enough for a
-    # clean rim), a predicted cone, then RANSAC. Each must agree with most rays to be taken.
-    starts = [(n0, float(np.arccos(np.clip(d0, -1, 1))))]
-    if seed is not None:
-        starts.append((_unit(np.asarray(seed[0], dtype=np.float64)), float(seed[1])))
-    start = None
-    for axis, half in starts:
-        if half < MAX_HALF_ANGLE_RAD:
-            consensus = (_angles(axis, rays) - half) ** 2 * f * f < tol2
-            if np.count_nonzero(consensus) >= START_CONSENSUS_FRACTION * n:
-                start = axis, half, consensus
-                break
-    if start is None:
+    if seed is None:
+        seed_axis, seed_half = _NO_SEED, math.nan
+    else:
+        seed_axis, seed_half = np.ascontiguousarray(seed[0], dtype=np.float64), float(seed[1])
+        if seed_axis.shape != (3,):
+            raise ValueError(f"seed axis must have shape (3,), got {seed_axis.shape}")
+    use_seed = seed is not None
+    out = _k_fit_cone_robust(rays, f, checks, seed_axis, seed_half, use_seed, False, _NO_SAMPLES,
+                             inlier_floor_px, outlier_px)
+    if out[0] == _NEED_RANSAC:
         rng = rng if rng is not None else np.random.default_rng(0)
-        start = _ransac(rays, n0, d0, f, tol2, rng, ransac_iterations)
-        if start is None:
-            return FitFailure("best", "no plausible cone through the edge points")
-    axis, half, consensus = start
-    if np.count_nonzero(consensus) < MIN_EDGE_POINTS:
-        return FitFailure("best", "no consistent rim among the edge points")
-    robust = _irls(rays, consensus, f, inlier_floor_px)
-    if robust is None:
-        return FitFailure("best", "too few edge points agree on one rim")
-    axis, half, consensus = robust
-    # Least squares on the inliers, with the exact angular residuals.
-    r_px = (_angles(axis, rays) - half) * f
-    sigma = max(1.4826 * _median(np.abs(r_px[consensus])), 1e-4)
-    inliers = np.abs(r_px) < max(3.5 * sigma, inlier_floor_px)
-    if np.count_nonzero(inliers) < MIN_EDGE_POINTS:
-        return FitFailure("best", "too few edge points agree on one rim")
-    axis, half, jtj = _gauss_newton(rays[inliers], axis, half)
-    resid = _angles(axis, rays[inliers]) - half
-    dof = max(np.count_nonzero(inliers) - 3, 1)
-    cov = np.linalg.inv(jtj) * float(resid @ resid) / dof
-    return _result("best", camera, axis, half, rays, inliers, cov)
+        samples = rng.integers(0, n, size=(ransac_iterations, 3))
+        out = _k_fit_cone_robust(rays, f, checks, seed_axis, seed_half, use_seed, True, samples,
+                                 inlier_floor_px, outlier_px)
+    status, axis, half, half_std, inliers, rms, xy, cov_xy = out
+    if status != _OK:
+        _raise_for(status)
+        return FitFailure("best", _REASONS[status])
+    # What `_result` does with the cone, with the camera model called once each.
+    centre_px = camera.normalised_to_pixels(xy)[0]
+    cov_px = _k_sandwich(camera.pixel_jacobian(xy)[0], cov_xy)
+    return CentreFit(method="best", axis_cam=axis, half_angle_rad=half, centre_px=centre_px,
+                     cov_centre_px2=cov_px, half_angle_std_rad=half_std, inliers=inliers, rms_residual_px=rms)
 
 
-def _ransac(rays: np.ndarray, n0: np.ndarray, d0: float, f: float, tol2: float, rng: np.random.Generator,
-            iterations: int) -> tuple[np.ndarray, float, np.ndarray] | None:
-    """Best cone by truncated squared residual over the plane fit of all rays and 3-ray samples;
-    returns axis, half-angle and the rays within tolerance of it."""
-    n = len(rays)
-    best_axis, best_half = n0, float(np.arccos(np.clip(d0, -1, 1)))
-    best_score = (np.sum(np.minimum((_angles(best_axis, rays) - best_half) ** 2 * f * f, tol2))
-                  if best_half < MAX_HALF_ANGLE_RAD else np.inf)
-    # All samples at once: the plane through three unit rays has normal (u_j - u_i) x (u_k - u_i).
-    idx = rng.integers(0, n, size=(iterations, 3))
-    idx = idx[(idx[:, 0] != idx[:, 1]) & (idx[:, 1] != idx[:, 2]) & (idx[:, 0] != idx[:, 2])]
-    normals = np.cross(rays[idx[:, 1]] - rays[idx[:, 0]], rays[idx[:, 2]] - rays[idx[:, 0]])
-    norms = np.linalg.norm(normals, axis=1)
-    good = norms > 1e-18
-    normals = normals[good] / norms[good, None]
-    d = np.einsum("ij,ij->i", normals, rays[idx[good, 0]])
-    normals *= np.where(d < 0, -1.0, 1.0)[:, None]
-    d = np.abs(d)
-    halves = np.arccos(np.clip(d, -1, 1))
-    # Only cones a sphere can make: straight edges (occluders) give half-angles near 90 deg.
-    plausible = halves < MAX_HALF_ANGLE_RAD
-    normals, halves, d = normals[plausible], halves[plausible], d[plausible]
-    if len(normals):
-        # Angular residuals to first order, (cos(theta) - u . a) / sin(theta): no arccos per ray and sample.
-        r = (d[None, :] - rays @ normals.T) * (f / np.sin(halves))[None, :]
-        scores = np.sum(np.minimum(r * r, tol2), axis=0)
-        k = int(np.argmin(scores))
-        if scores[k] < best_score:
-            best_axis, best_half, best_score = normals[k], float(halves[k]), scores[k]
-    if not np.isfinite(best_score):
-        return None
-    consensus = (_angles(best_axis, rays) - best_half) ** 2 * f * f < tol2
-    return best_axis, best_half, consensus
+def _raise_for(status: int) -> None:
+    """The exceptions of the kernels' status codes: a caller's bad rays, or a singular system
+    (numpy's solve raised LinAlgError there)."""
+    if status == _NOT_FORWARD:
+        raise ValueError("rays must point forward (z > 0)")
+    if status == _NOT_FINITE:
+        raise ValueError("rays must be finite")
+    if status == _SINGULAR:
+        raise np.linalg.LinAlgError("Singular matrix")
 
 
 def fit_centre(camera: Camera, rays: np.ndarray, *, method: Method = "best",
@@ -496,19 +1166,20 @@ def fit_centre(camera: Camera, rays: np.ndarray, *, method: Method = "best",
     through the ellipse's centre and whose half-angle is NaN. ``seed`` (a
     predicted cone) is used by ``best`` only, see `fit_cone_robust`.
     """
-    rays = np.asarray(rays, dtype=np.float64)
+    rays = np.ascontiguousarray(rays, dtype=np.float64)
     if rays.ndim != 2 or rays.shape[1] != 3:
         raise ValueError(f"rays must have shape (N, 3), got {rays.shape}")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
     if len(rays) < MIN_EDGE_POINTS:
         return FitFailure(method, f"too few edge points ({len(rays)} < {MIN_EDGE_POINTS})")
-    if np.any(rays[:, 2] <= 0):
-        raise ValueError("rays must point forward (z > 0)")
-    xy = rays[:, :2] / rays[:, 2:3]
-    sv = np.linalg.svd(xy - xy.mean(axis=0), compute_uv=False)
-    if not sv[1] > MIN_SPREAD_RATIO * sv[0]:
-        return FitFailure(method, "edge points lie on a line: no rim through them")
+    if method != "best":
+        # Forward, finite, and the un-distorted points' spread across their main direction (the
+        # robust fit's kernel runs these checks itself).
+        status = _k_check_rays(rays, True)
+        if status != _OK:
+            _raise_for(status)
+            return FitFailure(method, _REASONS[status])
     fit = _fit(camera, rays, method, rng, seed)
     if fit and method != "ellipse" and not (0 < fit.half_angle_rad < MAX_HALF_ANGLE_RAD and fit.axis_cam[2] > 0):
         return FitFailure(method, f"no plausible cone through the edge points (half-angle "
@@ -530,5 +1201,5 @@ def _fit(camera: Camera, rays: np.ndarray, method: str, rng, seed) -> CentreFit 
     if method == "cone-nonlinear":
         return fit_cone_nonlinear(camera, rays)
     if method == "best":
-        return fit_cone_robust(camera, rays, rng=rng, seed=seed)
+        return _fit_cone_robust(camera, rays, rng, seed, *_ROBUST_DEFAULTS, checks=True)
     raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import cv2
+import numba
 import numpy as np
 
 log = logging.getLogger(__name__)
@@ -143,6 +144,7 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
     bg, noise = background_and_noise(small)
     polarities = ("bright", "dark") if polarity == "auto" else (polarity,)
     found: dict[tuple, Blob] = {}
+    memo: dict = {}
     min_area = 0.4 * np.pi * (min_radius_px / factor) ** 2
     full_min_area = 0.4 * np.pi * min_radius_px ** 2
     max_area = 1.2 * np.pi * (max_radius_px / factor) ** 2
@@ -207,7 +209,7 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
                         x, y, w, h = cv2.boundingRect(contour)
                         start = box_around((x + box[0], y + box[1], w, h), width, height)
                         blob = blob_in_box(image, start, pol, min_radius_px=min_radius_px, max_radius_px=max_radius_px,
-                                           min_solidity=min_solidity, min_axis_ratio=min_axis_ratio)
+                                           min_solidity=min_solidity, min_axis_ratio=min_axis_ratio, memo=memo)
                         if blob is not None:
                             boxes.append((blob, blob.radius_px))
             return boxes
@@ -228,23 +230,81 @@ def box_around(bbox: tuple[int, int, int, int], width: int, height: int) -> tupl
 def _levels(roi: np.ndarray, polarity: str) -> tuple[float, float] | None:
     """Outside level (median of the region's border) and inside level (the 90th percentile, or 10th
     for dark spheres, of the pixels beyond it), both as np.median and np.percentile give them."""
-    border = np.concatenate([roi[0], roi[-1], roi[1:-1, 0], roi[1:-1, -1]])
-    n = border.size
-    part = np.partition(border, [(n - 1) // 2, n // 2])
-    outside = 0.5 * (float(part[(n - 1) // 2]) + float(part[n // 2]))
-    bins = 256 if roi.dtype == np.uint8 else 65536
-    hist = cv2.calcHist([roi], [0], None, [bins], [0, bins]).ravel()
-    values = np.flatnonzero(hist)
-    counts = hist[values]
-    keep = values > outside if polarity == "bright" else values < outside
-    values, counts = values[keep], counts[keep]
-    if values.size == 0:
-        return None
-    cum = np.cumsum(counts)
-    q = 0.9 if polarity == "bright" else 0.1
-    pos = q * (cum[-1] - 1)
-    lo, hi = values[np.searchsorted(cum, [np.floor(pos), np.ceil(pos)], side="right")]
-    return outside, float(lo + (pos - np.floor(pos)) * (hi - lo))
+    bright = polarity == "bright"
+    ok, outside, inside = _levels_kernel(roi, 256 if roi.dtype == np.uint8 else 65536, bright, 0.9 if bright else 0.1)
+    return (outside, inside) if ok else None
+
+
+@numba.njit(cache=True, nogil=True)
+def _levels_kernel(roi, bins, bright, q):
+    h, w = roi.shape
+    border = np.empty(2 * w + 2 * (h - 2), dtype=np.int64)
+    n = 0
+    for c in range(w):
+        border[n] = roi[0, c]
+        border[n + 1] = roi[h - 1, c]
+        n += 2
+    for r in range(1, h - 1):
+        border[n] = roi[r, 0]
+        border[n + 1] = roi[r, w - 1]
+        n += 2
+    border.sort()
+    outside = 0.5 * (float(border[(n - 1) // 2]) + float(border[n // 2]))
+    # Only the pixels beyond the outside level are counted, into interleaved histograms (8-bit) so
+    # that neighbouring pixels' increments do not wait on each other.
+    ways = 4 if bins <= 256 else 1
+    parts = np.zeros((ways, bins), dtype=np.int64)
+    if bright:
+        lim = int(np.floor(outside)) + 1  # v > outside
+        for r in range(h):
+            for c in range(w):
+                v = roi[r, c]
+                if v >= lim:
+                    parts[c % ways, v] += 1
+    else:
+        lim = int(np.ceil(outside)) - 1  # v < outside
+        for r in range(h):
+            for c in range(w):
+                v = roi[r, c]
+                if v <= lim:
+                    parts[c % ways, v] += 1
+    hist = parts[0]
+    for k in range(1, ways):
+        hist += parts[k]
+    # The pixels beyond the outside level, in increasing order of value.
+    total = 0
+    for v in range(bins):
+        total += hist[v]
+    if total == 0:
+        return False, outside, 0.0
+    # In float32, as on OpenCV's histogram counts: the level is then the one every earlier release gave.
+    pos = np.float32(q) * np.float32(total - 1)
+    k_lo, k_hi = np.floor(pos), np.ceil(pos)
+    lo, hi, seen = -1, -1, 0
+    for v in range(bins):
+        if hist[v] == 0:
+            continue
+        seen += hist[v]
+        if lo < 0 and seen > k_lo:
+            lo = v
+        if seen > k_hi:
+            hi = v
+            break
+    return True, outside, lo + float(pos - k_lo) * (hi - lo)
+
+
+@numba.njit(cache=True, nogil=True)
+def _mask_centroid(mask):
+    """Centroid (x, y) of a binary mask's pixels, as cv2.moments(binaryImage=True) gives it."""
+    m00, m10, m01 = 0, 0, 0
+    h, w = mask.shape
+    for r in range(h):
+        for c in range(w):
+            if mask[r, c]:
+                m00 += 1
+                m10 += c
+                m01 += r
+    return m10 / m00, m01 / m00
 
 
 def _silhouettes(image: np.ndarray, box: tuple[int, int, int, int], polarity: str):
@@ -297,7 +357,8 @@ def _settle_pass(image: np.ndarray, box: tuple[int, int, int, int], polarity: st
 
 def blob_in_box(image: np.ndarray, box: tuple[int, int, int, int], polarity: Literal["bright", "dark"], *,
                 min_radius_px: float = 8.0, max_radius_px: float | None = None, min_solidity: float = 0.75,
-                min_axis_ratio: float = 0.4, near_px: np.ndarray | None = None) -> Blob | None:
+                min_axis_ratio: float = 0.4, near_px: np.ndarray | None = None,
+                memo: dict | None = None) -> Blob | None:
     """The sphere image in a region of an image, or None.
 
     Thresholds the region half-way between its outside level (the median of
@@ -320,13 +381,26 @@ def blob_in_box(image: np.ndarray, box: tuple[int, int, int, int], polarity: Lit
     near_px : ndarray, shape (2,), optional
         Where the sphere is expected (e.g. predicted by a tracker): the first pass
         picks the silhouette nearest this point rather than the region's centre.
+    memo : dict, optional
+        Passes already made on this image, shared by the calls of one search (many of
+        its regions settle through the same ones).
     """
     height, width = image.shape
     max_radius_px = max_radius_px or 0.5 * min(height, width)
     target = None if near_px is None else np.asarray(near_px, dtype=np.float64)
+    memo = {} if memo is None else memo
+
+    def settle(box, target):
+        if target is not None:
+            return _settle_pass(image, box, polarity, target)
+        key = (box, polarity)
+        if key not in memo:
+            memo[key] = _settle_pass(image, box, polarity, None)
+        return memo[key]
+
     visited: list[tuple[int, int, int, int]] = []
     for _ in range(MAX_BOX_PASSES):
-        found = _settle_pass(image, box, polarity, target)
+        found = settle(box, target)
         if found is None:
             return None
         target = None
@@ -337,7 +411,7 @@ def blob_in_box(image: np.ndarray, box: tuple[int, int, int, int], polarity: Lit
             # A cycle (a level flipping by one grey value as the region shifts by a pixel): its
             # least region ends it, the same one whichever way the cycle was entered.
             box = min(visited[visited.index(found[-1]):])
-            found = _settle_pass(image, box, polarity, None)
+            found = settle(box, None)
             if found is None:
                 return None
             break
@@ -365,7 +439,7 @@ def blob_in_box(image: np.ndarray, box: tuple[int, int, int, int], polarity: Lit
         log.debug("blob at %s: solidity %.2f, axis ratio %.2f: not a sphere", (c0, r0), solidity, axis_ratio)
         return None
     touches = (x + c0 <= 1 or y + r0 <= 1 or x + w + c0 >= width - 1 or y + h + r0 >= height - 1)
-    moments = cv2.moments(mask, binaryImage=True)
-    centre = np.array([moments["m10"] / moments["m00"] + c0, moments["m01"] / moments["m00"] + r0])
+    mx, my = _mask_centroid(mask)
+    centre = np.array([mx + c0, my + r0])
     return Blob(centre_px=centre, radius_px=float(radius), box=box, mask=mask, polarity=polarity,
                 inside_level=inside, outside_level=outside, solidity=solidity, touches_border=touches)

@@ -6,7 +6,6 @@ import logging
 from dataclasses import dataclass
 from typing import Sequence
 
-import cv2
 import numpy as np
 
 from calibration.camera import Camera
@@ -68,19 +67,11 @@ class ImageResult:
     rejected: tuple[Rejected, ...]
 
 
-_EYE3 = np.eye(3)
-# OpenCV's fixed-point un-distortion as a first guess: Newton's method (`Camera.undistort`) then
-# needs a single step to the same root.
-_GUESS_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 1e-15)
-
-
 def rays_through(camera: Camera, points_px: np.ndarray) -> np.ndarray:
     """Unit rays (N, 3), camera frame, through distorted pixels (N, 2); NaN where un-distortion fails."""
-    guess = cv2.undistortPoints(np.ascontiguousarray(points_px).reshape(-1, 1, 2), camera.camera_matrix,
-                                camera.dist, R=_EYE3, P=_EYE3, criteria=_GUESS_CRITERIA).reshape(-1, 2)
-    xy = camera.pixels_to_normalised(points_px, initial=guess)
-    rays = np.column_stack([xy, np.ones(len(xy))])
-    return rays / np.sqrt(np.einsum("ij,ij->i", rays, rays))[:, None]
+    # One compiled call: Newton's method from the distorted point converges in a few steps to the
+    # root the former OpenCV first guess led to, so no guess is needed.
+    return camera.rays_cam(points_px)
 
 
 def locate_blob(camera: Camera, image: np.ndarray, blob: Blob, *, method: Method = "best",

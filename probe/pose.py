@@ -14,6 +14,10 @@
    with each sphere's centre ``C_j = R p_j + t`` and its diameter from the probe file.
 4. The tip ``R p_tip + t`` and its covariance from the pose's.
 
+Steps 2 to 4, with the rim fit of each sphere's centre before them, run in one numba kernel
+(`_pose_kernel`, no fastmath): each Gauss-Newton step is one pass over the rim rays that sums
+the normal equations directly, never forming the N x 3 or N x 6 Jacobian.
+
 References
 ----------
 S. Umeyama, "Least-squares estimation of transformation parameters between
@@ -24,10 +28,12 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
+import numba
 import numpy as np
 
 from calibration.camera import Camera
@@ -35,7 +41,7 @@ from calibration.probe_file import ProbeGeometry
 from calibration.rig import Rig
 from probe.detect import Workspace
 from probe.locate import ImageResult, SphereImage, locate_in_image
-from probe.stereo import pair_agreement
+from probe.stereo import _agreement
 
 log = logging.getLogger(__name__)
 
@@ -116,22 +122,49 @@ def fit_rigid(model_mm: np.ndarray, measured_mm: np.ndarray, weights: np.ndarray
         The same points in the world frame.
     weights : ndarray, shape (N,), optional
     """
-    model_mm = np.asarray(model_mm, dtype=np.float64)
-    measured_mm = np.asarray(measured_mm, dtype=np.float64)
+    model_mm = np.ascontiguousarray(model_mm, dtype=np.float64)
+    measured_mm = np.ascontiguousarray(measured_mm, dtype=np.float64)
     if model_mm.shape != measured_mm.shape or model_mm.ndim != 2 or model_mm.shape[1] != 3 or len(model_mm) < 3:
         raise ValueError(f"need matching (N>=3, 3) point sets, got {model_mm.shape} and {measured_mm.shape}")
-    w = np.ones(len(model_mm)) if weights is None else np.asarray(weights, dtype=np.float64)
-    w = w / w.sum()
-    mu_m = w @ model_mm
-    mu_d = w @ measured_mm
-    cov = (measured_mm - mu_d).T @ ((model_mm - mu_m) * w[:, None])
+    w = np.ones(len(model_mm)) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
+    if w.shape != (len(model_mm),):
+        raise ValueError(f"need one weight per point, shape ({len(model_mm)},), got {w.shape}")
+    return _rigid_kernel(model_mm, measured_mm, w)
+
+
+@numba.njit(cache=True, nogil=True)
+def _rigid_kernel(model, measured, weights):
+    """`fit_rigid` on checked arrays: weighted Kabsch, the 3x3 SVD by LAPACK."""
+    n = model.shape[0]
+    w = weights / weights.sum()
+    mu_m = np.zeros(3)
+    mu_d = np.zeros(3)
+    for k in range(n):
+        for i in range(3):
+            mu_m[i] += w[k] * model[k, i]
+            mu_d[i] += w[k] * measured[k, i]
+    cov = np.zeros((3, 3))
+    for k in range(n):
+        for i in range(3):
+            for j in range(3):
+                cov[i, j] += (measured[k, i] - mu_d[i]) * ((model[k, j] - mu_m[j]) * w[k])
     u, _, vt = np.linalg.svd(cov)
-    d = np.sign(np.linalg.det(u @ vt))
-    rot = u @ np.diag([1, 1, d]) @ vt
+    # No reflection: the last singular direction turns with the sign of det(U V^T).
+    det = _det3(u @ vt)
+    d = 1.0 if det > 0 else (-1.0 if det < 0 else 0.0)
     out = np.eye(4)
-    out[:3, :3] = rot
-    out[:3, 3] = mu_d - rot @ mu_m
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = u[i, 0] * vt[0, j] + u[i, 1] * vt[1, j] + d * u[i, 2] * vt[2, j]
+    for i in range(3):
+        out[i, 3] = mu_d[i] - (out[i, 0] * mu_m[0] + out[i, 1] * mu_m[1] + out[i, 2] * mu_m[2])
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _det3(a):
+    return (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]) - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+            + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
 
 
 def _apply(world_from_probe: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -156,16 +189,21 @@ def sphere_pair(cam_a: Camera, cam_b: Camera, si: SphereImage, sj: SphereImage, 
                 size_tol: float = 0.05) -> tuple[np.ndarray, float] | None:
     """Whether sphere images in two views can be one sphere: its centre (the midpoint of the two
     centre rays) and diameter, mm, or None. The test of `candidates_from_views`."""
-    ray_a, ray_b = si.fit.axis_cam @ cam_a.rotation, sj.fit.axis_cam @ cam_b.rotation
-    agree = pair_agreement(cam_a, cam_b, ray_a, ray_b, si.centre_px, sj.centre_px, si.radius_px(cam_a),
-                           sj.radius_px(cam_b), tol_a_px=epipolar_tol_px, tol_b_px=epipolar_tol_px,
-                           size_tol=size_tol)
+    agree = _agreement(cam_a, cam_b, _world_ray(cam_a, si.fit.axis_cam), _world_ray(cam_b, sj.fit.axis_cam),
+                       si.centre_px, sj.centre_px, si.radius_px(cam_a), sj.radius_px(cam_b), epipolar_tol_px,
+                       epipolar_tol_px, size_tol)
     if agree is None:
         return None
-    centre = agree[0]
-    dia = 0.5 * sum(2 * np.linalg.norm(centre - c.centre_world_mm) * np.sin(v.fit.half_angle_rad)
-                    for c, v in ((cam_a, si), (cam_b, sj)))
-    return centre, float(dia)
+    centre, _, _, dist_a, dist_b = agree
+    dia = 0.5 * (2 * dist_a * math.sin(si.fit.half_angle_rad) + 2 * dist_b * math.sin(sj.fit.half_angle_rad))
+    return centre, dia
+
+
+def _world_ray(cam: Camera, ray_cam: np.ndarray) -> tuple[float, float, float]:
+    """``ray_cam @ cam.rotation`` in plain floats (faster than numpy for one 3-vector)."""
+    x, y, z = ray_cam.tolist()
+    r0, r1, r2 = cam.rotation.tolist()
+    return (x * r0[0] + y * r1[0] + z * r2[0], x * r0[1] + y * r1[1] + z * r2[1], x * r0[2] + y * r1[2] + z * r2[2])
 
 
 def candidates_from_views(rig: Rig, per_view: Sequence[ImageResult], *, epipolar_tol_px: float = 3.0,
@@ -254,115 +292,464 @@ def assign_spheres(candidates: Sequence[Candidate], probe: ProbeGeometry,
 
 @dataclass(frozen=True, eq=False)
 class _RimRays:
-    """The rim rays of several spheres in all their views, concatenated sphere by sphere.
+    """The inlier rim rays of several spheres in all their views, concatenated term by term.
 
-    ``rays_world`` (N, 3) unit; each ray belongs to one term (a sphere in a view): ``term`` (N,)
-    its index, ``term_origin_world_mm`` (T, 3) the camera centre, ``term_focal_px`` (T,),
-    ``term_sphere`` (T,) the sphere's index (0..S-1). ``sphere`` (N,) is each ray's sphere and
-    ``starts`` (S,) where each sphere's rays begin.
+    A term is one sphere in one view. ``rays_world`` (3, N) holds the unit rays' x, y and z rows
+    (rows make the kernels' loops vector loops); term ``k`` holds the rays
+    ``term_start[k]:term_start[k + 1]`` (``term_start`` (T + 1,)) and has the camera centre
+    ``term_origin_world_mm[k]`` (T, 3), the focal length ``term_focal_px[k]`` (T,) and the sphere
+    ``term_sphere[k]`` (T,), in 0..n_spheres-1.
     """
 
     rays_world: np.ndarray
-    term: np.ndarray
+    term_start: np.ndarray
     term_origin_world_mm: np.ndarray
     term_focal_px: np.ndarray
     term_sphere: np.ndarray
-    sphere: np.ndarray
-    starts: np.ndarray
+    n_spheres: int
 
     @classmethod
     def of(cls, rig: Rig, views: Sequence[dict[str, SphereImage]]) -> "_RimRays":
-        rays, origins, focals, spheres, counts = [], [], [], [], []
+        cam_of: dict[str, int] = {}
+        rotations, origins, focals = [], [], []
+        rays, inliers, counts, term_cam, term_sphere = [], [], [], [], []
         for s, sphere_views in enumerate(views):
             for name, view in sphere_views.items():
-                cam = rig.camera(name)
-                rays.append(view.rays_cam[view.fit.inliers] @ cam.rotation)
-                origins.append(cam.centre_world_mm)
-                focals.append(cam.focal_px)
-                spheres.append(s)
-                counts.append(len(rays[-1]))
-        term = np.repeat(np.arange(len(counts)), counts)
-        term_sphere = np.array(spheres)
-        sphere = term_sphere[term]
-        return cls(np.concatenate(rays), term, np.array(origins), np.array(focals), term_sphere, sphere,
-                   np.searchsorted(sphere, np.arange(len(views))))
+                k = cam_of.get(name)
+                if k is None:
+                    cam = rig.camera(name)
+                    k = cam_of[name] = len(rotations)
+                    rotations.append(cam.rotation)
+                    origins.append(cam.centre_world_mm)
+                    focals.append(cam.focal_px)
+                rays.append(view.rays_cam)
+                inliers.append(view.fit.inliers)
+                counts.append(len(view.rays_cam))
+                term_cam.append(k)
+                term_sphere.append(s)
+        if not rays:
+            raise ValueError("no views to take rim rays from")
+        cam = np.array(term_cam, dtype=np.int64)
+        all_rays = np.asarray(np.concatenate(rays), dtype=np.float64)
+        rays_world, term_start = _gather_rays(all_rays, np.concatenate(inliers), np.array(counts, dtype=np.int64),
+                                              cam, np.array(rotations))
+        return cls(rays_world, term_start, np.array(origins)[cam], np.array(focals)[cam],
+                   np.array(term_sphere, dtype=np.int64), len(views))
 
-    def residuals(self, centres_world_mm: np.ndarray, radii_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """`probe.stereo.rim_residuals` of every ray (N,) px and d residual / d centre (N, 3) px/mm,
-        for sphere centres (S, 3) and radii (S,)."""
+
+@numba.njit(cache=True, nogil=True)
+def _gather_rays(rays_cam, inliers, counts, term_cam, cam_rotation):
+    """The inlier rays of all terms turned to the world (``rays_cam @ rotation``) as rows x, y, z
+    (3, M), and where each term begins (T + 1,)."""
+    n_terms = len(counts)
+    term_start = np.empty(n_terms + 1, dtype=np.int64)
+    out = np.empty((3, np.count_nonzero(inliers)))
+    m, i = 0, 0
+    for t in range(n_terms):
+        term_start[t] = m
+        rot = cam_rotation[term_cam[t]]
+        for _ in range(counts[t]):
+            if inliers[i]:
+                x, y, z = rays_cam[i, 0], rays_cam[i, 1], rays_cam[i, 2]
+                for j in range(3):
+                    out[j, m] = x * rot[0, j] + y * rot[1, j] + z * rot[2, j]
+                m += 1
+            i += 1
+    term_start[n_terms] = m
+    return out, term_start
+
+
+@numba.njit(cache=True, nogil=True)
+def _rim_normal(rays, term_start, term_sphere, term_origin, term_focal, centres, radii, normal, rhs, sum_sq,
+                count):
+    """The normal equations of the rim residuals about each sphere's centre, in one pass over the rays.
+
+    With r the residual of `probe.stereo.rim_residuals` (px) and d = dr/dC (px/mm) of each ray of
+    sphere s: ``normal[s]`` (S, 6) = sum d d^T (xx, xy, xz, yy, yz, zz), ``rhs[s]`` (S, 3) =
+    sum d r, ``sum_sq[s]`` (S,) = sum r^2, ``count[s]`` (S,) the rays; all overwritten. ``rays``
+    (3, N) holds the unit rays' x, y and z rows.
+
+    The residual is f atan(tan(angle - theta)), tan(angle - theta) from the sines and cosines of the
+    two angles and atan by its series while |tan| <= 0.01 (the first term left out is below 2e-19
+    rad): as accurate as ``f (atan2(sin, cos) - asin(R / L))``, and with no call in the loop LLVM
+    vectorises it. Larger residuals (rare: outliers, a poor seed) take the atan2 form.
+    """
+    normal[:] = 0.0
+    rhs[:] = 0.0
+    sum_sq[:] = 0.0
+    count[:] = 0
+    longest = 0
+    for t in range(len(term_sphere)):
+        longest = max(longest, term_start[t + 1] - term_start[t])
+    scratch = np.empty((4, longest))
+    d_x, d_y, d_z, res = scratch[0], scratch[1], scratch[2], scratch[3]
+    for t in range(len(term_sphere)):
+        s = term_sphere[t]
+        focal = term_focal[t]
         # What depends on the sphere and camera only, once per term.
-        v = centres_world_mm[self.term_sphere] - self.term_origin_world_mm
-        length = np.sqrt(np.einsum("ij,ij->i", v, v))
-        ratio = radii_mm[self.term_sphere] / length
-        theta = np.arcsin(ratio)
+        vx = centres[s, 0] - term_origin[t, 0]
+        vy = centres[s, 1] - term_origin[t, 1]
+        vz = centres[s, 2] - term_origin[t, 2]
+        length = math.sqrt(vx * vx + vy * vy + vz * vz)
+        # np.divide: IEEE results (inf, NaN) as numpy gives, where `/` would raise ZeroDivisionError.
+        ratio = np.divide(radii[s], length)
+        cos_theta = math.sqrt(1.0 - ratio * ratio)
         # d theta/dC = -R / (L^2 cos theta) a, folded with the focal length.
-        k_theta = self.term_focal_px * ratio / (length * np.sqrt(1.0 - ratio * ratio))
-        a = (v / length[:, None])[self.term]
-        focal = self.term_focal_px[self.term]
-        cos = np.einsum("ij,ij->i", self.rays_world, a)
-        across = self.rays_world - cos[:, None] * a
-        sin = np.sqrt(np.einsum("ij,ij->i", across, across))
-        resid = focal * (np.arctan2(sin, cos) - theta[self.term])
-        # d angle/dC = -(u - cos a) / (L sin).
-        d_angle = across * (-focal / (length[self.term] * np.maximum(sin, 1e-12)))[:, None]
-        return resid, d_angle + a * k_theta[self.term][:, None]
+        k_theta = np.divide(focal * ratio, length * cos_theta)
+        ax, ay, az = np.divide(vx, length), np.divide(vy, length), np.divide(vz, length)
+        i0, n = term_start[t], term_start[t + 1] - term_start[t]
+        ux, uy, uz = rays[0, i0:i0 + n], rays[1, i0:i0 + n], rays[2, i0:i0 + n]
+        # No reduction here, and np.divide / np.sqrt carry no Python error checks: a vector loop.
+        for j in range(n):
+            cos = ux[j] * ax + uy[j] * ay + uz[j] * az
+            px, py, pz = ux[j] - cos * ax, uy[j] - cos * ay, uz[j] - cos * az
+            sin = np.sqrt(px * px + py * py + pz * pz)
+            tan = np.divide(sin * cos_theta - cos * ratio, cos * cos_theta + sin * ratio)
+            tan2 = tan * tan
+            # atan(x) = x (1 - x^2/3 + x^4/5 - x^6/7 + ...)
+            res[j] = focal * (tan * (1.0 + tan2 * (-1 / 3 + tan2 * (1 / 5 - tan2 * (1 / 7)))))
+            # d angle/dC = -(u - cos a) / (L sin).
+            g = np.divide(-focal, length * np.maximum(sin, 1e-12))
+            d_x[j] = px * g + ax * k_theta
+            d_y[j] = py * g + ay * k_theta
+            d_z[j] = pz * g + az * k_theta
+        limit = 0.01 * focal
+        nxx = nxy = nxz = nyy = nyz = nzz = 0.0
+        bx = by = bz = ss = 0.0
+        for j in range(n):
+            x, y, z, r = d_x[j], d_y[j], d_z[j], res[j]
+            if not abs(r) <= limit:
+                cos = ux[j] * ax + uy[j] * ay + uz[j] * az
+                px, py, pz = ux[j] - cos * ax, uy[j] - cos * ay, uz[j] - cos * az
+                r = focal * (math.atan2(math.sqrt(px * px + py * py + pz * pz), cos) - math.asin(ratio))
+            nxx += x * x
+            nxy += x * y
+            nxz += x * z
+            nyy += y * y
+            nyz += y * z
+            nzz += z * z
+            bx += x * r
+            by += y * r
+            bz += z * r
+            ss += r * r
+        normal[s, 0] += nxx
+        normal[s, 1] += nxy
+        normal[s, 2] += nxz
+        normal[s, 3] += nyy
+        normal[s, 4] += nyz
+        normal[s, 5] += nzz
+        rhs[s, 0] += bx
+        rhs[s, 1] += by
+        rhs[s, 2] += bz
+        sum_sq[s] += ss
+        count[s] += n
+
+
+@numba.njit(cache=True, nogil=True)
+def _nan_max(a, b):
+    """max(a, b), NaN when either is (as np.max): a NaN step must not pass for convergence."""
+    return a if a > b or a != a else b
+
+
+@numba.njit(cache=True, nogil=True)
+def _unpack_symmetric(packed, out):
+    out[0, 0], out[0, 1], out[0, 2] = packed[0], packed[1], packed[2]
+    out[1, 0], out[1, 1], out[1, 2] = packed[1], packed[3], packed[4]
+    out[2, 0], out[2, 1], out[2, 2] = packed[2], packed[4], packed[5]
+
+
+@numba.njit(cache=True, nogil=True)
+def _lu_factor(a, piv):
+    """LU factors of the square ``a`` in place, with partial pivoting (as LAPACK's getrf); False when
+    a pivot is exactly zero, where `numpy.linalg.solve` raises "Singular matrix"."""
+    n = a.shape[0]
+    for k in range(n):
+        p = k
+        big = abs(a[k, k])
+        for i in range(k + 1, n):
+            if abs(a[i, k]) > big:
+                big = abs(a[i, k])
+                p = i
+        piv[k] = p
+        if a[p, k] == 0.0:
+            return False
+        if p != k:
+            for j in range(n):
+                a[k, j], a[p, j] = a[p, j], a[k, j]
+        for i in range(k + 1, n):
+            a[i, k] /= a[k, k]
+            f = a[i, k]
+            for j in range(k + 1, n):
+                a[i, j] -= f * a[k, j]
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _lu_solve(lu, piv, b):
+    """``b`` overwritten by the solution x of A x = b, A factored by `_lu_factor`."""
+    n = lu.shape[0]
+    for k in range(n):
+        p = piv[k]
+        if p != k:
+            b[k], b[p] = b[p], b[k]
+    for i in range(n):
+        for j in range(i):
+            b[i] -= lu[i, j] * b[j]
+    for i in range(n - 1, -1, -1):
+        for j in range(i + 1, n):
+            b[i] -= lu[i, j] * b[j]
+        b[i] /= lu[i, i]
+
+
+@numba.njit(cache=True, nogil=True)
+def _lu_inverse(lu, piv, scale, out):
+    """``out`` = A^-1 * scale, A factored by `_lu_factor`."""
+    n = lu.shape[0]
+    col = np.empty(n)
+    for j in range(n):
+        col[:] = 0.0
+        col[j] = 1.0
+        _lu_solve(lu, piv, col)
+        for i in range(n):
+            out[i, j] = col[i] * scale
+
+
+@numba.njit(cache=True, nogil=True)
+def _centres_kernel(rays, term_start, term_sphere, term_origin, term_focal, seeds, radii, iterations):
+    """`_sphere_centres` on the arrays of a `_RimRays`: (centres, covariances, -1), or the index of
+    a sphere whose normal matrix is singular in place of the -1."""
+    n_s = seeds.shape[0]
+    centres = seeds.copy()
+    covs = np.empty((n_s, 3, 3))
+    normal = np.empty((n_s, 6))
+    rhs = np.empty((n_s, 3))
+    sum_sq = np.empty(n_s)
+    count = np.empty(n_s, dtype=np.int64)
+    lu = np.empty((n_s, 3, 3))
+    piv = np.empty((n_s, 3), dtype=np.int64)
+    step = np.empty((n_s, 3))
+    for _ in range(iterations):
+        _rim_normal(rays, term_start, term_sphere, term_origin, term_focal, centres, radii, normal, rhs, sum_sq,
+                    count)
+        for s in range(n_s):
+            _unpack_symmetric(normal[s], lu[s])
+            if not _lu_factor(lu[s], piv[s]):
+                return centres, covs, s
+            step[s] = rhs[s]
+            _lu_solve(lu[s], piv[s], step[s])
+        biggest_step, biggest = 0.0, 0.0
+        for s in range(n_s):
+            for i in range(3):
+                centres[s, i] -= step[s, i]
+                biggest_step = _nan_max(biggest_step, abs(step[s, i]))
+                biggest = _nan_max(biggest, abs(centres[s, i]))
+        if biggest_step < 1e-13 * (1 + biggest):
+            break
+    # The covariance from the last step's system: the step was below rounding.
+    for s in range(n_s):
+        _lu_inverse(lu[s], piv[s], sum_sq[s] / max(count[s] - 3, 1), covs[s])
+    return centres, covs, -1
+
+
+@numba.njit(cache=True, nogil=True)
+def _turn_left(rot, wx, wy, wz, out):
+    """``out`` = R(w) @ rot, R(w) the rotation of the vector w (as `rotation_from_vector`)."""
+    turn = np.eye(3)
+    angle = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if angle < 1e-15:
+        turn[0, 1], turn[0, 2], turn[1, 2] = -wz, wy, -wx
+        turn[1, 0], turn[2, 0], turn[2, 1] = wz, -wy, wx
+    else:
+        kx, ky, kz = wx / angle, wy / angle, wz / angle
+        k = np.zeros((3, 3))
+        k[0, 1], k[0, 2], k[1, 2] = -kz, ky, -kx
+        k[1, 0], k[2, 0], k[2, 1] = kz, -ky, kx
+        sin, versine = math.sin(angle), 1 - math.cos(angle)
+        for i in range(3):
+            for j in range(3):
+                turn[i, j] = (turn[i, j] + sin * k[i, j]) + (versine * k[i, 0] * k[0, j]
+                                                             + versine * k[i, 1] * k[1, j]
+                                                             + versine * k[i, 2] * k[2, j])
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = turn[i, 0] * rot[0, j] + turn[i, 1] * rot[1, j] + turn[i, 2] * rot[2, j]
+
+
+@numba.njit(cache=True, nogil=True)
+def _refine_kernel(rays, term_start, term_sphere, term_origin, term_focal, model, radii, world_from_probe,
+                   iterations):
+    """`_refine` on the arrays of a `_RimRays`: (pose, 6x6 covariance, rim RMS px, ok); not ok when
+    the normal matrix is singular."""
+    n_s = model.shape[0]
+    pose = world_from_probe.copy()
+    arms = np.empty((n_s, 3))
+    centres = np.empty((n_s, 3))
+    normal = np.empty((n_s, 6))
+    rhs = np.empty((n_s, 3))
+    sum_sq = np.empty(n_s)
+    count = np.empty(n_s, dtype=np.int64)
+    a = np.empty((3, 3))
+    ma = np.empty((3, 3))
+    jtj = np.empty((6, 6))
+    jtr = np.empty(6)
+    piv = np.empty(6, dtype=np.int64)
+    rot = np.empty((3, 3))
+    cov = np.empty((6, 6))
+    total_sq, n_rays = 0.0, 0
+    for _ in range(iterations):
+        for s in range(n_s):
+            for i in range(3):
+                arms[s, i] = model[s, 0] * pose[i, 0] + model[s, 1] * pose[i, 1] + model[s, 2] * pose[i, 2]
+                centres[s, i] = arms[s, i] + pose[i, 3]
+        _rim_normal(rays, term_start, term_sphere, term_origin, term_focal, centres, radii, normal, rhs, sum_sq,
+                    count)
+        # Left perturbation: C' = exp([w]) R p + t + dt, so dC/dw = -[R p]x, dC/dt = I, and a ray's
+        # row of the Jacobian is (arm x d, d): J^T J = [[M A M^T, M A], [A M^T, A]] with M = [arm]x.
+        jtj[:] = 0.0
+        jtr[:] = 0.0
+        total_sq, n_rays = 0.0, 0
+        for s in range(n_s):
+            _unpack_symmetric(normal[s], a)
+            x, y, z = arms[s, 0], arms[s, 1], arms[s, 2]
+            for j in range(3):
+                ma[0, j] = -z * a[1, j] + y * a[2, j]
+                ma[1, j] = z * a[0, j] - x * a[2, j]
+                ma[2, j] = -y * a[0, j] + x * a[1, j]
+            for i in range(3):
+                jtj[i, 0] += -ma[i, 1] * z + ma[i, 2] * y
+                jtj[i, 1] += ma[i, 0] * z - ma[i, 2] * x
+                jtj[i, 2] += -ma[i, 0] * y + ma[i, 1] * x
+                for j in range(3):
+                    jtj[i, 3 + j] += ma[i, j]
+                    jtj[3 + j, i] += ma[i, j]
+                    jtj[3 + i, 3 + j] += a[i, j]
+            b0, b1, b2 = rhs[s, 0], rhs[s, 1], rhs[s, 2]
+            jtr[0] += y * b2 - z * b1
+            jtr[1] += z * b0 - x * b2
+            jtr[2] += x * b1 - y * b0
+            jtr[3] += b0
+            jtr[4] += b1
+            jtr[5] += b2
+            total_sq += sum_sq[s]
+            n_rays += count[s]
+        if not _lu_factor(jtj, piv):
+            return pose, cov, np.nan, False
+        _lu_solve(jtj, piv, jtr)
+        # jtr now holds -delta.
+        _turn_left(pose[:3, :3], -jtr[0], -jtr[1], -jtr[2], rot)
+        pose[:3, :3] = rot
+        biggest = 0.0
+        for i in range(3):
+            pose[i, 3] -= jtr[3 + i]
+        for i in range(6):
+            biggest = _nan_max(biggest, abs(jtr[i]))
+        if biggest < 1e-13:
+            break
+    # The covariance and RMS from the last step's system: the step was below rounding.
+    _lu_inverse(jtj, piv, total_sq / max(n_rays - 6, 1), cov)
+    return pose, cov, math.sqrt(total_sq / n_rays), True
 
 
 def _sphere_centres(rim: _RimRays, seeds_world_mm: np.ndarray, radii_mm: np.ndarray,
                     iterations: int = 30) -> tuple[np.ndarray, np.ndarray]:
     """Each sphere's centre fitted to its own rim rays with a known radius (Gauss-Newton, all spheres at
     once, as `probe.stereo.fit_sphere_to_rims` one at a time); returns centres (S, 3) and their
-    covariances (S, 3, 3), mm."""
-    centres = np.array(seeds_world_mm, dtype=np.float64)
-    for _ in range(iterations):
-        r, jac = rim.residuals(centres, radii_mm)
-        jtj = np.add.reduceat(np.einsum("ni,nj->nij", jac, jac), rim.starts, axis=0)
-        jtr = np.add.reduceat(jac * r[:, None], rim.starts, axis=0)
-        delta = -np.linalg.solve(jtj, jtr[:, :, None])[:, :, 0]
-        centres += delta
-        if np.max(np.abs(delta)) < 1e-13 * (1 + np.max(np.abs(centres))):
-            break
-    # The covariance from the last step's system: the step was below rounding.
-    counts = np.diff(np.append(rim.starts, len(r)))
-    variance = np.add.reduceat(r * r, rim.starts) / np.maximum(counts - 3, 1)
-    return centres, np.linalg.inv(jtj) * variance[:, None, None]
+    covariances (S, 3, 3), mm.
+
+    The iteration stops when the largest step of any sphere is below rounding; the covariance is
+    ``inv(J^T J) * sum r^2 / (n - 3)`` per sphere, from the last step's system.
+    """
+    centres, covs, singular = _centres_kernel(rim.rays_world, rim.term_start, rim.term_sphere,
+                                              rim.term_origin_world_mm, rim.term_focal_px,
+                                              np.ascontiguousarray(seeds_world_mm, dtype=np.float64),
+                                              np.ascontiguousarray(radii_mm, dtype=np.float64), iterations)
+    if singular >= 0:
+        raise np.linalg.LinAlgError(f"the rim rays of sphere {singular} do not determine its centre")
+    return centres, covs
 
 
 def _refine(rim: _RimRays, model_index: np.ndarray, probe: ProbeGeometry, world_from_probe: np.ndarray,
             iterations: int = 15) -> tuple[np.ndarray, np.ndarray, float]:
     """Pose of least rim residual over all spheres and views; returns pose, 6x6 covariance, rim RMS px.
 
-    The covariance is over (rotation vector, translation), left perturbation, rad and mm.
+    Gauss-Newton on the six pose parameters until every step is below 1e-13; the covariance is over
+    (rotation vector, translation), left perturbation, rad and mm: ``inv(J^T J) * sum r^2 / (n - 6)``
+    from the last step's system, and the RMS is sqrt(sum r^2 / n).
     """
-    model = probe.sphere_centres_probe_mm[model_index]
-    radii = 0.5 * probe.sphere_diameters_mm[model_index]
-    pose = world_from_probe.copy()
-
-    def evaluate(p):
-        arms = model @ p[:3, :3].T
-        r, d_c = rim.residuals(arms + p[:3, 3], radii)
-        # Left perturbation: C' = exp([w]) R p + t + dt, so dC/dw = -[R p]x, dC/dt = I.
-        return r, np.hstack([np.cross(arms[rim.sphere], d_c), d_c])
-
-    for _ in range(iterations):
-        r, jac = evaluate(pose)
-        jtj = jac.T @ jac
-        delta = -np.linalg.solve(jtj, r @ jac)
-        pose = pose.copy()
-        pose[:3, :3] = rotation_from_vector(delta[:3]) @ pose[:3, :3]
-        pose[:3, 3] += delta[3:]
-        if np.max(np.abs(delta)) < 1e-13:
-            break
-    # The covariance and RMS from the last step's system: the step was below rounding.
-    dof = max(len(r) - 6, 1)
-    cov = np.linalg.inv(jtj) * float(r @ r) / dof
-    return pose, cov, float(np.sqrt(np.mean(r**2)))
+    model = np.ascontiguousarray(probe.sphere_centres_probe_mm[model_index], dtype=np.float64)
+    radii = np.ascontiguousarray(0.5 * probe.sphere_diameters_mm[model_index], dtype=np.float64)
+    pose, cov, rms, ok = _refine_kernel(rim.rays_world, rim.term_start, rim.term_sphere, rim.term_origin_world_mm,
+                                        rim.term_focal_px, model, radii,
+                                        np.ascontiguousarray(world_from_probe, dtype=np.float64), iterations)
+    if not ok:
+        raise np.linalg.LinAlgError("the rim rays do not determine the probe's pose")
+    return pose, cov, rms
 
 
-def _tip_covariance(world_from_probe: np.ndarray, cov_pose: np.ndarray, tip_probe_mm: np.ndarray) -> np.ndarray:
-    arm = world_from_probe[:3, :3] @ tip_probe_mm
-    jac = np.column_stack([-_skew(arm), np.eye(3)])
-    return jac @ cov_pose @ jac.T
+@numba.njit(cache=True, nogil=True)
+def _pose_kernel(rays, term_start, term_sphere, term_origin, term_focal, seeds, radii, model, tip_probe, refine):
+    """The numbers of `pose_from_assignment` in one call, for the arrays of a `_RimRays` and the used
+    spheres' seeds (S, 3), radii (S,) and probe-frame centres (S, 3).
+
+    Returns (status, measured centres (S, 3), pose (4, 4), 6x6 covariance, rim RMS px, residuals
+    (S,) mm, RMS mm, tip (3,), tip covariance (3, 3)); status -1 when all went well, the index of a
+    sphere whose rims do not fix its centre, or S when those of all do not fix the pose.
+    """
+    n_s = seeds.shape[0]
+    measured, covs, singular = _centres_kernel(rays, term_start, term_sphere, term_origin, term_focal, seeds,
+                                               radii, 30)
+    cov_pose = np.full((6, 6), np.nan)
+    cov_tip = np.full((3, 3), np.nan)
+    resid = np.full(n_s, np.nan)
+    tip = np.full(3, np.nan)
+    if singular >= 0:
+        return singular, measured, np.eye(4), cov_pose, np.nan, resid, np.nan, tip, cov_tip
+    # Weighted by each centre's precision; uniform when one is not usable.
+    weights = np.empty(n_s)
+    usable = True
+    for s in range(n_s):
+        weights[s] = np.divide(1.0, covs[s, 0, 0] + covs[s, 1, 1] + covs[s, 2, 2])
+        usable = usable and np.isfinite(weights[s]) and weights[s] > 0
+    if not usable:
+        weights[:] = 1.0
+    pose = _rigid_kernel(model, measured, weights)
+    rim_rms = np.nan
+    if refine:
+        pose, cov_pose, rim_rms, ok = _refine_kernel(rays, term_start, term_sphere, term_origin, term_focal, model,
+                                                     radii, pose, 15)
+        if not ok:
+            return n_s, measured, pose, cov_pose, np.nan, resid, np.nan, tip, cov_tip
+    total = 0.0
+    for s in range(n_s):
+        sq = 0.0
+        for i in range(3):
+            e = (model[s, 0] * pose[i, 0] + model[s, 1] * pose[i, 1] + model[s, 2] * pose[i, 2] + pose[i, 3]
+                 - measured[s, i])
+            sq += e * e
+        resid[s] = math.sqrt(sq)
+        total += resid[s] * resid[s]
+    arm = np.empty(3)
+    for i in range(3):
+        arm[i] = tip_probe[0] * pose[i, 0] + tip_probe[1] * pose[i, 1] + tip_probe[2] * pose[i, 2]
+        tip[i] = arm[i] + pose[i, 3]
+    if refine:
+        # d tip = J (dw, dt) with J = [-[arm]x, I].
+        jac = np.zeros((3, 6))
+        jac[0, 1], jac[0, 2], jac[1, 2] = arm[2], -arm[1], arm[0]
+        jac[1, 0], jac[2, 0], jac[2, 1] = -arm[2], arm[1], -arm[0]
+        for i in range(3):
+            jac[i, 3 + i] = 1.0
+        half = np.zeros((3, 6))
+        for i in range(3):
+            for j in range(6):
+                for k in range(6):
+                    half[i, j] += jac[i, k] * cov_pose[k, j]
+        for i in range(3):
+            for j in range(3):
+                cov_tip[i, j] = 0.0
+                for k in range(6):
+                    cov_tip[i, j] += half[i, k] * jac[j, k]
+    return -1, measured, pose, cov_pose, rim_rms, resid, math.sqrt(total / n_s), tip, cov_tip
 
 
 def solve_probe_pose(rig: Rig, candidates: Sequence[Candidate], probe: ProbeGeometry, *,
@@ -400,23 +787,30 @@ def pose_from_assignment(rig: Rig, candidates: Sequence[Candidate], model_index:
     probe sphere of ``candidates[k]``): each sphere's centre from its rims, the weighted rigid fit of
     those, then the refinement on all rims at once. The tracker (`probe.track`) ends here too.
     """
-    mod = np.asarray(model_index, dtype=int)
-    model = probe.sphere_centres_probe_mm
-    radii = 0.5 * probe.sphere_diameters_mm
+    mod = np.asarray(model_index, dtype=np.int64)
+    if mod.shape != (len(candidates),):
+        raise ValueError(f"need one probe sphere index per candidate, got shape {mod.shape} for "
+                         f"{len(candidates)} candidates")
+    if len(candidates) < 3:
+        raise ValueError(f"a pose needs 3 or more spheres, got {len(candidates)}")
     rim = _RimRays.of(rig, [c.views for c in candidates])
-    # Each used sphere's own centre: its rims in all its views, with the probe file's diameter.
-    measured, covs = _sphere_centres(rim, np.array([c.centre_world_mm for c in candidates]), radii[mod])
-    weights = 1.0 / np.trace(covs, axis1=1, axis2=2)
-    pose = fit_rigid(model[mod], measured, weights if np.all(np.isfinite(weights) & (weights > 0)) else None)
-    cov_pose, rim_rms = None, float("nan")
-    if options.refine:
-        pose, cov_pose, rim_rms = _refine(rim, mod, probe, pose)
-    resid = np.linalg.norm(_apply(pose, model[mod]) - measured, axis=1)
-    rms = float(np.sqrt(np.mean(resid**2)))
-    used = tuple(sorted((SphereUse(int(j), c, float(r), dict(cand.views))
-                         for j, c, r, cand in zip(mod, measured, resid, candidates)), key=lambda u: u.index))
-    tip = _apply(pose, probe.tip_probe_mm[None])[0]
-    cov_tip = _tip_covariance(pose, cov_pose, probe.tip_probe_mm) if cov_pose is not None else np.full((3, 3), np.nan)
+    # Each used sphere's own centre from its rims in all its views, with the probe file's diameter;
+    # the rigid fit of those weighted by their precision; the refinement on all rims at once.
+    status, measured, pose, cov_pose, rim_rms, resid, rms, tip, cov_tip = _pose_kernel(
+        rim.rays_world, rim.term_start, rim.term_sphere, rim.term_origin_world_mm, rim.term_focal_px,
+        np.array([c.centre_world_mm for c in candidates], dtype=np.float64),
+        np.ascontiguousarray(0.5 * probe.sphere_diameters_mm[mod], dtype=np.float64),
+        np.ascontiguousarray(probe.sphere_centres_probe_mm[mod], dtype=np.float64),
+        np.ascontiguousarray(probe.tip_probe_mm, dtype=np.float64), bool(options.refine))
+    if status >= len(candidates):
+        raise np.linalg.LinAlgError("the rim rays do not determine the probe's pose")
+    if status >= 0:
+        raise np.linalg.LinAlgError(f"the rim rays of sphere {int(mod[status])} do not determine its centre")
+    if not options.refine:
+        cov_pose = None
+    used = tuple(sorted((SphereUse(j, c, r, dict(cand.views))
+                         for j, c, r, cand in zip(mod.tolist(), measured, resid.tolist(), candidates)),
+                        key=lambda u: u.index))
     if rms > options.max_rms_mm:
         return ProbePose("residual over limit", f"fit residual {rms:.4f} mm > {options.max_rms_mm} mm",
                          spheres=used, rms_mm=rms, rim_rms_px=rim_rms)

@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -227,16 +228,33 @@ def fit_sphere_to_rims(cameras: Sequence[Camera], rays_world: Sequence[np.ndarra
     )
 
 
-def _closest_point(o1, d1, o2, d2) -> np.ndarray:
-    """Midpoint of the shortest segment between two rays (a seed for matching only)."""
-    w = o1 - o2
-    a, b, c = d1 @ d1, d1 @ d2, d2 @ d2
-    d, e = d1 @ w, d2 @ w
+# Matching works on one pair of 3-vectors at a time: plain float arithmetic is several times faster
+# there than numpy's per-call overhead.
+def _floats(v) -> list[float]:
+    return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
+
+
+def _closest_point(o1, d1, o2, d2) -> tuple[float, float, float]:
+    """Midpoint of the shortest segment between two rays (a seed for matching only); 3-vectors as
+    sequences of floats."""
+    w0, w1, w2 = o1[0] - o2[0], o1[1] - o2[1], o1[2] - o2[2]
+    a = d1[0] * d1[0] + d1[1] * d1[1] + d1[2] * d1[2]
+    b = d1[0] * d2[0] + d1[1] * d2[1] + d1[2] * d2[2]
+    c = d2[0] * d2[0] + d2[1] * d2[1] + d2[2] * d2[2]
+    d = d1[0] * w0 + d1[1] * w1 + d1[2] * w2
+    e = d2[0] * w0 + d2[1] * w1 + d2[2] * w2
     den = a * c - b * b
     if den < 1e-15:
-        return o1 + d1 * 1e6
+        return o1[0] + d1[0] * 1e6, o1[1] + d1[1] * 1e6, o1[2] + d1[2] * 1e6
     s, t = (b * e - c * d) / den, (a * e - b * d) / den
-    return 0.5 * (o1 + s * d1 + o2 + t * d2)
+    return (0.5 * (o1[0] + s * d1[0] + o2[0] + t * d2[0]), 0.5 * (o1[1] + s * d1[1] + o2[1] + t * d2[1]),
+            0.5 * (o1[2] + s * d1[2] + o2[2] + t * d2[2]))
+
+
+def _depth_mm(cam: Camera, point: tuple[float, float, float]) -> float:
+    """z of a world point in the camera frame, mm."""
+    r = cam.rotation[2].tolist()
+    return r[0] * point[0] + r[1] * point[1] + r[2] * point[2] + cam.translation_mm.item(2)
 
 
 def pair_agreement(cam_a: Camera, cam_b: Camera, ray_a_world: np.ndarray, ray_b_world: np.ndarray,
@@ -262,18 +280,35 @@ def pair_agreement(cam_a: Camera, cam_b: Camera, ray_a_world: np.ndarray, ray_b_
     -------
     (midpoint_world_mm, error_a_px, error_b_px), or None when they disagree.
     """
-    point = _closest_point(cam_a.centre_world_mm, ray_a_world, cam_b.centre_world_mm, ray_b_world)
-    if cam_a.to_cam(point)[0, 2] <= 0 or cam_b.to_cam(point)[0, 2] <= 0:
+    agree = _agreement(cam_a, cam_b, ray_a_world, ray_b_world, centre_a_px, centre_b_px, radius_a_px, radius_b_px,
+                       tol_a_px, tol_b_px, size_tol)
+    return None if agree is None else (agree[0], agree[1], agree[2])
+
+
+def _agreement(cam_a, cam_b, ray_a_world, ray_b_world, centre_a_px, centre_b_px, radius_a_px, radius_b_px,
+               tol_a_px, tol_b_px, size_tol):
+    """`pair_agreement`, its 3-vectors also as sequences of floats, with the midpoint's distances to
+    the two optical centres (mm) after the errors."""
+    o_a, o_b = cam_a.centre_world_mm.tolist(), cam_b.centre_world_mm.tolist()
+    point = _closest_point(o_a, _floats(ray_a_world), o_b, _floats(ray_b_world))
+    if _depth_mm(cam_a, point) <= 0 or _depth_mm(cam_b, point) <= 0:
         return None
-    e_a = float(np.linalg.norm(cam_a.project(point)[0] - centre_a_px))
-    e_b = float(np.linalg.norm(cam_b.project(point)[0] - centre_b_px))
-    if e_a > tol_a_px or e_b > tol_b_px:
-        return None
-    size_a = radius_a_px * np.linalg.norm(point - cam_a.centre_world_mm) / cam_a.focal_px
-    size_b = radius_b_px * np.linalg.norm(point - cam_b.centre_world_mm) / cam_b.focal_px
+    # The size test before the projections: it needs none (every test must pass, so order is free).
+    dist_a, dist_b = math.dist(point, o_a), math.dist(point, o_b)
+    size_a = radius_a_px * dist_a / cam_a.focal_px
+    size_b = radius_b_px * dist_b / cam_b.focal_px
     if abs(size_a - size_b) > size_tol * 0.5 * (size_a + size_b):
         return None
-    return point, e_a, e_b
+    midpoint = np.array(point)
+    (u, v), (cu, cv) = cam_a.project(midpoint)[0].tolist(), _floats(centre_a_px)
+    e_a = math.hypot(u - cu, v - cv)
+    if e_a > tol_a_px:
+        return None
+    (u, v), (cu, cv) = cam_b.project(midpoint)[0].tolist(), _floats(centre_b_px)
+    e_b = math.hypot(u - cu, v - cv)
+    if e_b > tol_b_px:
+        return None
+    return midpoint, e_a, e_b, dist_a, dist_b
 
 
 def match_views(cameras: Sequence[Camera], centres_px: Sequence[Sequence[np.ndarray]],

@@ -36,7 +36,6 @@ from probe.detect import Blob, Workspace, blob_in_box, box_around
 from probe.locate import Rejected, SphereImage, locate_blobs
 from probe.pose import (Candidate, PoseOptions, ProbePose, _apply, fit_rigid, pose_from_assignment, sphere_pair,
                         track_frame)
-from probe.render import rim_rays
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +113,8 @@ class ProbeTracker:
         self._previous: np.ndarray | None = None
         # Per view: probe sphere index -> polarity of its blob, for the spheres used in the last frame.
         self._seen: list[dict[int, str]] = [{} for _ in self.rig.cameras]
+        # Per view: probe sphere index -> (its blob's region, its centre image px) in the last frame.
+        self._boxes: list[dict[int, tuple[tuple[int, int, int, int], np.ndarray]]] = [{} for _ in self.rig.cameras]
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
@@ -183,6 +184,8 @@ class ProbeTracker:
         self._previous, self._last = self._last, pose.world_from_probe
         self._seen = [{u.index: u.views[cam.name].blob.polarity for u in pose.spheres if cam.name in u.views}
                       for cam in self.rig.cameras]
+        self._boxes = [{u.index: (u.views[cam.name].blob.box, u.views[cam.name].centre_px) for u in pose.spheres
+                        if cam.name in u.views} for cam in self.rig.cameras]
 
     def _predict(self) -> np.ndarray:
         """The pose expected in this frame: the last one moved on by the last frame-to-frame motion."""
@@ -199,10 +202,15 @@ class ProbeTracker:
         dist = np.linalg.norm(centres_cam, axis=1)
         ahead = centres_cam[:, 2] > 1.5 * radii
         # Predicted silhouettes: the images of rays around each predicted tangent cone.
-        cones = [(centres_cam[j] / dist[j], float(np.arcsin(min(radii[j] / dist[j], 1.0)))) for j in range(len(radii))]
-        rims = np.concatenate([rim_rays(a, h, _RIM_SAMPLES) for a, h in cones])
+        axes = centres_cam / dist[:, None]
+        halves = np.arcsin(np.minimum(radii / dist, 1.0))
+        cones = [(axes[j], float(halves[j])) for j in range(len(radii))]
+        rims = np.vstack([_cone_rims(axes, halves, _RIM_SAMPLES).reshape(-1, 3), axes])
         with np.errstate(divide="ignore", invalid="ignore"):
-            rim_px = cam.normalised_to_pixels(rims[:, :2] / rims[:, 2:3]).reshape(len(radii), _RIM_SAMPLES, 2)
+            px_all = cam.normalised_to_pixels(rims[:, :2] / rims[:, 2:3])
+        rim_px = px_all[:-len(radii)].reshape(len(radii), _RIM_SAMPLES, 2)
+        centre_px = px_all[-len(radii):]
+        last = self._boxes[k]
         polarities = self._seen[k]
         default = max(set(polarities.values()), key=list(polarities.values()).count) if polarities else "bright"
         groups: dict[tuple, tuple[Blob, list[int]]] = {}
@@ -219,6 +227,14 @@ class ProbeTracker:
                 continue
             # A sphere the border cuts is tried too: its blob says so, as it does to the search.
             start = box_around((int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)), cam.width, cam.height)
+            if j in last and np.all(np.isfinite(centre_px[j])):
+                # Last frame's settled region moved with the sphere is most often this frame's too:
+                # then one pass confirms it (where it starts changes no result, only the passes).
+                (c0, r0, c1, r1), before = last[j]
+                du, dv = np.rint(centre_px[j] - before).astype(int)
+                moved = (max(c0 + du, 0), max(r0 + dv, 0), min(c1 + du, cam.width), min(r1 + dv, cam.height))
+                if moved[2] - moved[0] >= 3 and moved[3] - moved[1] >= 3:
+                    start = moved
             blob = blob_in_box(image, start, polarities.get(j, default), min_radius_px=self.min_radius_px,
                                near_px=np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)]))
             if blob is None or blob.touches_border:
@@ -299,6 +315,17 @@ class ProbeTracker:
         if off.max() > self.options.distance_tol_mm or dia_off.max() > self.options.diameter_tol_mm:
             return None, "tracked spheres do not fit the probe's layout", np.inf
         return candidates, model_index, float(np.sqrt(np.mean(off**2)))
+
+
+def _cone_rims(axes: np.ndarray, halves: np.ndarray, count: int) -> np.ndarray:
+    """Unit rays (S, count, 3) evenly around each of S cones (unit axes (S, 3), half-angles (S,) rad)."""
+    helper = np.where(np.abs(axes[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    e1 = np.cross(axes, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(axes, e1)
+    phi = np.linspace(0, 2 * np.pi, count, endpoint=False)
+    around = np.cos(phi)[None, :, None] * e1[:, None] + np.sin(phi)[None, :, None] * e2[:, None]
+    return np.cos(halves)[:, None, None] * axes[:, None] + np.sin(halves)[:, None, None] * around
 
 
 def _labellings(views: Sequence[_ViewResult]) -> list[list[dict[int, SphereImage]]]:

@@ -223,6 +223,166 @@ def test_bad_shapes_are_value_errors_naming_the_shape(call, shape):
         call(camera)
 
 
+# ------------------------------------------------------------------ compiled kernels (cross-method)
+
+# The kernels compute the same IEEE operations as the numpy formulas; only BLAS's summation order
+# in the 3x3 tilt product differs, by a few ulp.
+KERNEL_TOL = 1e-13
+
+
+def _reference_lens(dist: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The lens model and its Jacobian, vectorised numpy (the module's formulas, written out again)."""
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = dist[:12]
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    g = num / den
+    dg = (k1 + r2 * (2 * k2 + 3 * k3 * r2)) * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))
+    dg = dg / (den * den)
+    sx, sy = s1 + 2 * s2 * r2, s3 + 2 * s4 * r2
+    xd = x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + r2 * (s1 + s2 * r2)
+    yd = y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + r2 * (s3 + s4 * r2)
+    jac = np.empty((len(xy), 2, 2))
+    jac[:, 0, 0] = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x + 2 * x * sx
+    jac[:, 0, 1] = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y + 2 * y * sx
+    jac[:, 1, 0] = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y + 2 * x * sy
+    jac[:, 1, 1] = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x + 2 * y * sy
+    return np.column_stack([xd, yd]), jac
+
+
+def _reference_pixels_to_normalised(camera: Camera, px: np.ndarray) -> np.ndarray:
+    """Vectorised numpy Newton on all points at once, with `Camera.undistort`'s validity rules."""
+    target = np.column_stack([(px[:, 0] - camera.cx) / camera.fx, (px[:, 1] - camera.cy) / camera.fy])
+    hom = np.column_stack([target, np.ones(len(target))]) @ np.linalg.inv(camera._tilt).T
+    target = hom[:, :2] / hom[:, 2:3]
+    xy = target.copy()
+    active = np.ones(len(xy), dtype=bool)
+    with np.errstate(all="ignore"):
+        for _ in range(60):
+            resid, jac = _reference_lens(camera.dist, xy)
+            r = resid - target
+            det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+            step = np.column_stack([jac[:, 1, 1] * r[:, 0] - jac[:, 0, 1] * r[:, 1],
+                                    jac[:, 0, 0] * r[:, 1] - jac[:, 1, 0] * r[:, 0]]) / det[:, None]
+            new = np.where(active[:, None], xy - step, xy)
+            done = np.abs(step).max(axis=1) <= 1e-15 * (1 + np.abs(xy).max(axis=1))
+            active &= ~(done | ~np.isfinite(step).all(axis=1))
+            xy = new
+            if not active.any():
+                break
+        resid, jac = _reference_lens(camera.dist, xy)
+        valid = ((np.abs(resid - target).max(axis=1) < 1e-12 * (1 + np.abs(target).max(axis=1)))
+                 & (jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0] > 0)
+                 & (np.sum(xy * target, axis=1) >= 0))
+    xy[~valid] = np.nan
+    return xy
+
+
+_KERNEL_CAMERAS = {
+    "5": lambda: _strong_camera(STRONG_RATIONAL[:5]),
+    "8": lambda: _strong_camera(STRONG_RATIONAL),
+    "14-tilt": lambda: _strong_camera(STRONG_FULL),
+    "fold": lambda: _folding_camera(),
+}
+
+
+@pytest.mark.parametrize("make", _KERNEL_CAMERAS.values(), ids=_KERNEL_CAMERAS.keys())
+def test_kernels_match_a_vectorised_numpy_reference(make):
+    camera = make()
+    rng = np.random.default_rng(17)
+    # Over the image and far beyond it, where the strong lenses and the folding one have no inverse.
+    px = rng.uniform([-0.5 * camera.width, -0.5 * camera.height], [1.5 * camera.width, 1.5 * camera.height],
+                     size=(3000, 2))
+    xy = rng.uniform(-0.5, 0.5, size=(500, 2))
+    ours = camera.pixels_to_normalised(px)
+    theirs = _reference_pixels_to_normalised(camera, px)
+    assert np.array_equal(np.isnan(ours), np.isnan(theirs))
+    assert np.isnan(ours).any() and np.isfinite(ours).any()
+    finite = np.isfinite(ours)
+    assert np.abs(ours[finite] - theirs[finite]).max() < KERNEL_TOL
+    lens, jac = _reference_lens(camera.dist, xy)
+    assert np.array_equal(camera._distort_no_tilt(xy), lens)
+    assert np.array_equal(camera._distort_jacobian(xy), jac)
+    rays = camera.rays_cam(px)
+    ref_rays = unit(np.column_stack([theirs, np.ones(len(theirs))]))
+    assert np.array_equal(np.isnan(rays), np.isnan(ref_rays))
+    assert np.abs(rays[finite[:, 0]] - ref_rays[finite[:, 0]]).max() < KERNEL_TOL
+
+
+def test_one_point_and_a_batch_give_the_same_bits():
+    """Each point is computed on its own, also across the kernels' chunks of points."""
+    camera = _strong_camera(STRONG_FULL)
+    rng = np.random.default_rng(23)
+    px = rng.uniform([-300, -300], [1500, 1200], size=(700, 2))
+    xy = rng.uniform(-0.5, 0.5, size=(700, 2))
+    batch = camera.pixels_to_normalised(px)
+    single = np.vstack([camera.pixels_to_normalised(p) for p in px])
+    assert np.array_equal(batch, single, equal_nan=True)
+    assert np.array_equal(camera.rays_world(px), np.vstack([camera.rays_world(p) for p in px]), equal_nan=True)
+    assert np.array_equal(camera.normalised_to_pixels(xy), np.vstack([camera.normalised_to_pixels(p) for p in xy]))
+    assert np.array_equal(camera.pixel_jacobian(xy), np.concatenate([camera.pixel_jacobian(p) for p in xy]))
+
+
+def test_input_layout_and_dtype_do_not_change_the_result():
+    camera = _strong_camera(STRONG_RATIONAL)
+    rng = np.random.default_rng(29)
+    px = rng.uniform([0, 0], [1200, 900], size=(50, 2)).astype(np.float32).astype(np.float64)
+    expected = camera.pixels_to_normalised(px)
+    readonly = px.copy()
+    readonly.setflags(write=False)
+    wide = np.column_stack([px, np.zeros(len(px))])
+    for variant in (px.astype(np.float32), np.asfortranarray(px), readonly, wide[:, :2], px.tolist()):
+        assert np.array_equal(camera.pixels_to_normalised(variant), expected)
+
+
+def test_initial_guess_leads_to_the_same_root():
+    camera = _strong_camera(STRONG_FULL)
+    px = _border_pixels(camera)
+    plain = camera.pixels_to_normalised(px)
+    guess = cv2.undistortPoints(px.reshape(-1, 1, 2), camera.camera_matrix, camera.dist).reshape(-1, 2)
+    guess[::5, 1] = np.nan  # a non-finite coordinate falls back to the distorted point's
+    guided = camera.pixels_to_normalised(px, initial=guess)
+    assert np.abs(guided - plain).max() < KERNEL_TOL
+    with pytest.raises(ValueError, match="initial"):
+        camera.pixels_to_normalised(px, initial=guess[:-1])
+
+
+def test_rays_through_is_the_camera_rays():
+    from probe.locate import rays_through
+
+    camera = _folding_camera()
+    px = np.array([[600.0, 450.0], [900.0, 300.0], [1250.0, 450.0], [-100.0, -200.0]])
+    rays = rays_through(camera, px)
+    assert np.array_equal(rays, camera.rays_cam(px), equal_nan=True)
+    # The last two lie beyond the fold (r_d > 0.544): no ray, not a wrong one.
+    assert np.all(np.isfinite(rays[:2])) and np.all(np.isnan(rays[2:]))
+    assert np.abs(np.linalg.norm(rays[:2], axis=1) - 1).max() < FRAME_TOL
+
+
+def test_degenerate_inputs_give_ieee_results_not_exceptions():
+    camera = _strong_camera(STRONG_FULL)
+    # A point in the camera's focal plane (z = 0) has no image; NaN in, NaN out.
+    on_plane = camera.project(np.array([[10.0, 0.0, 0.0], [0.0, 0.0, 0.0]]))
+    assert not np.isfinite(on_plane).any()
+    assert np.all(np.isnan(camera.pixels_to_normalised(np.array([np.nan, 100.0]))))
+    assert np.all(np.isnan(camera.pixel_jacobian(np.array([np.nan, 0.1]))))
+    for call, shape in ((camera.pixels_to_normalised, (0, 2)), (camera.normalised_to_pixels, (0, 2)),
+                        (camera.rays_world, (0, 3)), (camera.pixel_jacobian, (0, 2, 2))):
+        assert call(np.zeros((0, 2))).shape == shape
+    assert camera.project(np.zeros((0, 3))).shape == (0, 2)
+
+
+def test_integer_intrinsics_and_tilt_only_cameras():
+    pin = Camera("pin", 100, 80, 90, 91, 49, 39, dist=np.zeros(5))
+    px = np.array([[10.0, 20.0], [49.0, 39.0]])
+    expected = np.column_stack([(px[:, 0] - 49) / 90, (px[:, 1] - 39) / 91])
+    assert np.array_equal(pin.pixels_to_normalised(px), expected)
+    tilted = Camera("t", 100, 80, 90.0, 91.0, 49.5, 39.5, dist=np.r_[np.zeros(12), 0.01, -0.02], dist_length=14)
+    xy = np.array([[0.1, -0.2], [0.3, 0.25]])
+    assert np.abs(tilted.undistort(tilted.distort(xy)) - xy).max() < 1e-15
+
+
 # ------------------------------------------------------------------------ real data (regression)
 
 STEREO_SAMPLES = shared_data() / "opencv-stereo-samples"

@@ -8,12 +8,17 @@ import pytest
 
 from conftest import angle_between, rim_rays_cam, true_cone, unit
 from probe.centre import (
+    MAX_HALF_ANGLE_RAD,
     METHODS,
     MIN_EDGE_POINTS,
+    START_CONSENSUS_FRACTION,
     CentreFit,
     FitFailure,
+    ellipse_centre,
+    ellipse_centre_px,
     fit_centre,
     fit_cone_robust,
+    fit_ellipse,
 )
 from probe.detect import find_blobs
 from probe.locate import locate_in_image
@@ -251,6 +256,31 @@ def test_unknown_method_is_a_value_error(small_camera):
         fit_centre(small_camera, rim_rays_cam(centre, radius, 30), method="circle")
 
 
+def test_non_finite_and_backward_rays_are_value_errors(small_camera):
+    centre, radius = POSES[1]
+    rays = rim_rays_cam(centre, radius, 30)
+    bad = rays.copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        fit_centre(small_camera, bad)
+    with pytest.raises(ValueError, match="finite"):
+        fit_cone_robust(small_camera, bad)
+    bad = rays.copy()
+    bad[5] = -bad[5]
+    for method in METHODS:
+        with pytest.raises(ValueError, match="forward"):
+            fit_centre(small_camera, bad, method=method)
+
+
+def test_robust_fit_of_degenerate_rays_is_a_failure(small_camera):
+    # Called directly, without fit_centre's input checks. Identical rays: no plane through their tips.
+    fit = fit_cone_robust(small_camera, np.tile(unit(np.array([0.1, 0.2, 1.0])), (20, 1)))
+    assert isinstance(fit, FitFailure) and "line" in fit.reason
+    # Rays in one plane through the eye: their tips lie on a great circle, a "cone" of 90 degrees.
+    fit = fit_cone_robust(small_camera, _line_rays(through_principal_point=False))
+    assert isinstance(fit, FitFailure) and "no plausible cone" in fit.reason
+
+
 def test_failure_is_falsy_and_fit_is_truthy(small_camera):
     centre, radius = POSES[1]
     assert fit_centre(small_camera, rim_rays_cam(centre, radius, 30))
@@ -406,3 +436,242 @@ def test_wrong_image_size_is_a_value_error(small_camera):
 def test_colour_image_is_a_value_error():
     with pytest.raises(ValueError, match="grey"):
         find_blobs(np.zeros((90, 120, 3), dtype=np.uint8))
+
+
+# --------------------------------------------------------------------------- compiled vs reference
+# The `best` fit and the ellipse fit run as numba kernels. Here is the same algorithm written plainly
+# in numpy (the module's former implementation), to which the kernels must agree to rounding.
+REF_CENTRE_TOL_PX = 1e-9
+REF_HALF_ANGLE_TOL_RAD = 1e-12
+REF_COV_REL_TOL = 1e-6
+
+
+def _ref_angles(axis, rays):
+    cos = rays @ axis
+    across = rays - cos[:, None] * axis
+    return np.arctan2(np.sqrt(np.einsum("ij,ij->i", across, across)), cos)
+
+
+def _ref_basis(axis):
+    e1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(axis, e1)
+
+
+def _ref_median(values):
+    part = np.partition(values, [(values.size - 1) // 2, values.size // 2])
+    return 0.5 * (part[(values.size - 1) // 2] + part[values.size // 2])
+
+
+def _ref_consensus(axis, half, rays, f, tol2):
+    return (_ref_angles(axis, rays) - half) ** 2 * f * f < tol2
+
+
+def _ref_ransac(rays, n0, d0, f, tol2, rng, iterations):
+    best_axis, best_half = n0, float(np.arccos(np.clip(d0, -1, 1)))
+    best_score = (np.sum(np.minimum((_ref_angles(best_axis, rays) - best_half) ** 2 * f * f, tol2))
+                  if best_half < MAX_HALF_ANGLE_RAD else np.inf)
+    idx = rng.integers(0, len(rays), size=(iterations, 3))
+    idx = idx[(idx[:, 0] != idx[:, 1]) & (idx[:, 1] != idx[:, 2]) & (idx[:, 0] != idx[:, 2])]
+    normals = np.cross(rays[idx[:, 1]] - rays[idx[:, 0]], rays[idx[:, 2]] - rays[idx[:, 0]])
+    norms = np.linalg.norm(normals, axis=1)
+    good = norms > 1e-18
+    normals = normals[good] / norms[good, None]
+    d = np.einsum("ij,ij->i", normals, rays[idx[good, 0]])
+    normals *= np.where(d < 0, -1.0, 1.0)[:, None]
+    d = np.abs(d)
+    halves = np.arccos(np.clip(d, -1, 1))
+    keep = halves < MAX_HALF_ANGLE_RAD
+    normals, halves, d = normals[keep], halves[keep], d[keep]
+    if len(normals):
+        r = (d[None, :] - rays @ normals.T) * (f / np.sin(halves))[None, :]
+        scores = np.sum(np.minimum(r * r, tol2), axis=0)
+        k = int(np.argmin(scores))
+        if scores[k] < best_score:
+            best_axis, best_half, best_score = normals[k], float(halves[k]), scores[k]
+    if not np.isfinite(best_score):
+        return None
+    return best_axis, best_half, _ref_consensus(best_axis, best_half, rays, f, tol2)
+
+
+def _ref_irls(rays, consensus, f, floor_px, iterations=60, tol_px=1e-7):
+    inside = rays[consensus]
+    q = np.linalg.solve(inside.T @ inside, inside.sum(axis=0))
+    e1, e2 = _ref_basis(q / np.linalg.norm(q))
+    rotation = np.array([e1, e2, q / np.linalg.norm(q)])
+    local = rays @ rotation.T
+    q = rotation @ q
+    across = np.sqrt(np.max(local[:, 0] ** 2 + local[:, 1] ** 2))
+    for it in range(iterations):
+        px_per_unit = f / np.sqrt(max(q @ q - 1.0, 1e-30))
+        r_px = (local @ q - 1.0) * -px_per_unit
+        sigma = max(1.4826 * _ref_median(np.abs(r_px[consensus])), 1e-4)
+        w = np.maximum(1.0 - (r_px / max(4.685 * sigma, floor_px)) ** 2, 0.0) ** 2
+        support = w > 0
+        if np.count_nonzero(support) < MIN_EDGE_POINTS:
+            return None
+        q_new = np.linalg.solve((local.T * w) @ local, local.T @ w)
+        dq = q_new - q
+        moved_px = (across * np.hypot(dq[0], dq[1]) + abs(dq[2])) * px_per_unit
+        q = q_new
+        frozen = it >= iterations // 2
+        if (frozen or np.array_equal(support, consensus)) and moved_px <= tol_px:
+            break
+        if not frozen:
+            consensus = support
+    norm = np.linalg.norm(q)
+    return rotation.T @ q / norm, float(np.arccos(1.0 / norm)), consensus
+
+
+def _ref_gauss_newton(rays, axis, half):
+    for _ in range(20):
+        e1, e2 = _ref_basis(axis)
+        cos = rays @ axis
+        sin = np.linalg.norm(rays - cos[:, None] * axis, axis=1)
+        r = np.arctan2(sin, cos) - half
+        jac = np.column_stack([(rays @ np.column_stack([e1, e2])) / -np.maximum(sin, 1e-12)[:, None],
+                               -np.ones(len(rays))])
+        jtj = jac.T @ jac
+        step = np.linalg.solve(jtj, -(r @ jac))
+        axis = axis + step[0] * e1 + step[1] * e2
+        axis /= np.linalg.norm(axis)
+        half += step[2]
+        if np.max(np.abs(step)) < 1e-15:
+            break
+    return axis, half, jtj
+
+
+def _reference_best(camera, rays, rng=None, seed=None, floor_px=0.08, tol2=1.0):
+    """(axis, half-angle, inliers, centre_px, cov_centre_px2), or None where the fit fails."""
+    f = camera.focal_px
+    mean = rays.mean(axis=0)
+    _, sv, vt = np.linalg.svd(rays - mean, full_matrices=False)
+    n0 = vt[2] if vt[2] @ mean >= 0 else -vt[2]
+    d0 = n0 @ mean
+    if sv[1] / sv[0] < 1e-3:
+        return None
+    start = None
+    for axis, half in [(n0, float(np.arccos(np.clip(d0, -1, 1))))] + ([seed] if seed is not None else []):
+        if half < MAX_HALF_ANGLE_RAD:
+            consensus = _ref_consensus(axis, half, rays, f, tol2)
+            if np.count_nonzero(consensus) >= START_CONSENSUS_FRACTION * len(rays):
+                start = consensus
+                break
+    if start is None:
+        found = _ref_ransac(rays, n0, d0, f, tol2, rng if rng is not None else np.random.default_rng(0), 200)
+        if found is None:
+            return None
+        start = found[2]
+    if np.count_nonzero(start) < MIN_EDGE_POINTS:
+        return None
+    robust = _ref_irls(rays, start, f, floor_px)
+    if robust is None:
+        return None
+    axis, half, consensus = robust
+    r_px = (_ref_angles(axis, rays) - half) * f
+    sigma = max(1.4826 * _ref_median(np.abs(r_px[consensus])), 1e-4)
+    inliers = np.abs(r_px) < max(3.5 * sigma, floor_px)
+    axis, half, jtj = _ref_gauss_newton(rays[inliers], axis, half)
+    resid = _ref_angles(axis, rays[inliers]) - half
+    cov = np.linalg.inv(jtj) * (resid @ resid) / max(np.count_nonzero(inliers) - 3, 1)
+    xy = axis[:2] / axis[2]
+    e1, e2 = _ref_basis(axis)
+    d_div = np.array([[1 / axis[2], 0, -axis[0] / axis[2] ** 2], [0, 1 / axis[2], -axis[1] / axis[2] ** 2]])
+    j_px = camera.pixel_jacobian(xy)[0] @ d_div @ np.column_stack([e1, e2])
+    return axis, half, inliers, camera.normalised_to_pixels(xy)[0], j_px @ cov[:2, :2] @ j_px.T
+
+
+def _assert_matches_reference(camera, rays, **kw):
+    fit = fit_centre(camera, rays, **kw)
+    ref = _reference_best(camera, rays, **kw)
+    assert fit and ref is not None
+    axis, half, inliers, centre_px, cov_px = ref
+    assert np.array_equal(fit.inliers, inliers)
+    assert np.abs(fit.centre_px - centre_px).max() < REF_CENTRE_TOL_PX
+    assert abs(fit.half_angle_rad - half) < REF_HALF_ANGLE_TOL_RAD
+    assert np.abs(fit.cov_centre_px2 - cov_px).max() < REF_COV_REL_TOL * np.abs(cov_px).max()
+    return fit
+
+
+def test_best_matches_the_numpy_reference_on_renders(small_camera, off_axis_render, occluded):
+    """Clean rims (the plane start) and rims 30 % hidden by an occluder (the RANSAC start)."""
+    _, _, _, images = occluded
+    for image in [off_axis_render.image, *images[:3]]:
+        found = locate_in_image(small_camera, image)
+        assert found.spheres
+        for sphere in found.spheres:
+            _assert_matches_reference(small_camera, sphere.rays_cam)
+
+
+def test_best_matches_the_numpy_reference_with_outliers_and_seeds(small_camera):
+    centre, radius = POSES[1]
+    axis, half = true_cone(centre, radius)
+    for trial in range(4):
+        rng = np.random.default_rng(10 + trial)
+        good = _noisy(small_camera, rim_rays_cam(centre, radius, 150, phase_rad=trial), NOISE_PX, rng)
+        # A straight edge 5 px outside part of the rim (an occluder's), a quarter of the points.
+        edge = unit(good[:50] + np.array([5.0, 0.0, 0.0]) / small_camera.focal_px)
+        rays = np.vstack([good[50:], edge])
+        _assert_matches_reference(small_camera, rays, rng=np.random.default_rng(trial))
+        # A sixth of the points 8 px off: the plane start is refused, a predicted cone mostly taken.
+        rays = np.vstack([good[25:], unit(good[:25] + np.array([8.0, 0.0, 0.0]) / small_camera.focal_px)])
+        seed = (unit(axis + rng.normal(scale=0.5 / small_camera.focal_px, size=3)), half)
+        _assert_matches_reference(small_camera, rays, seed=seed)
+        _assert_matches_reference(small_camera, good, seed=seed)
+
+
+class _CountingRng:
+    """A Generator that counts the RANSAC draws made from it."""
+
+    def __init__(self, seed: int):
+        self.rng = np.random.default_rng(seed)
+        self.draws = 0
+
+    def integers(self, *args, **kwargs):
+        self.draws += 1
+        return self.rng.integers(*args, **kwargs)
+
+
+def test_seeded_and_ransac_starts_reach_one_fixed_point(small_camera):
+    """Outliers pull the plane through all ray tips off the rim, so the plane start is refused; a
+    predicted cone is taken without any RANSAC draw, and without it RANSAC runs. Both reweightings
+    end at the same fixed point."""
+    centre, radius = POSES[2]
+    axis, half = true_cone(centre, radius)
+    rng = np.random.default_rng(5)
+    good = _noisy(small_camera, rim_rays_cam(centre, radius, 170), NOISE_PX, rng)
+    # 15 % of the points on an arc some 20 px outside the rim: fewer than the 20 % a start may miss.
+    other = _noisy(small_camera, rim_rays_cam(centre, 1.4 * radius, 30, arc_rad=1.5), NOISE_PX, rng)
+    rays = np.vstack([good, other])
+    seeded_rng, free_rng = _CountingRng(1), _CountingRng(1)
+    seed = (unit(axis + np.array([0.3, -0.2, 0.0]) / small_camera.focal_px), half)
+    seeded = fit_cone_robust(small_camera, rays, rng=seeded_rng, seed=seed)
+    free = fit_cone_robust(small_camera, rays, rng=free_rng)
+    assert seeded_rng.draws == 0 and free_rng.draws == 1
+    assert np.array_equal(seeded.inliers, free.inliers) and not free.inliers[170:].any()
+    assert np.abs(seeded.centre_px - free.centre_px).max() < REF_CENTRE_TOL_PX
+    assert abs(seeded.half_angle_rad - free.half_angle_rad) < REF_HALF_ANGLE_TOL_RAD
+    # A clean rim takes the plane start: no draw either.
+    clean_rng = _CountingRng(1)
+    assert fit_cone_robust(small_camera, good, rng=clean_rng) and clean_rng.draws == 0
+
+
+def test_ellipse_kernel_matches_the_numpy_fit(small_camera, off_axis_render):
+    found = locate_in_image(small_camera, off_axis_render.image, method="ellipse")
+    rim = found.spheres[0].rays_cam
+    centre, radius = POSES[2]
+    arcs = [rim, rim_rays_cam(centre, radius, 40, arc_rad=np.pi),
+            _noisy(small_camera, rim_rays_cam(centre, radius, 60), NOISE_PX, np.random.default_rng(2))]
+    for rays in arcs:
+        xy = rays[:, :2] / rays[:, 2:3]
+        cam = small_camera
+        pts = np.column_stack([cam.fx * xy[:, 0] + cam.cx, cam.fy * xy[:, 1] + cam.cy])
+        cu, cv = ellipse_centre(fit_ellipse(pts))
+        ref = small_camera.normalised_to_pixels(np.array([(cu - small_camera.cx) / small_camera.fx,
+                                                          (cv - small_camera.cy) / small_camera.fy]))[0]
+        assert np.abs(ellipse_centre_px(small_camera, rays) - ref).max() < REF_CENTRE_TOL_PX
+
+
+def test_ellipse_of_degenerate_points_is_none(small_camera):
+    assert ellipse_centre_px(small_camera, np.tile(unit(np.array([0.1, 0.2, 1.0])), (20, 1))) is None
+    assert ellipse_centre_px(small_camera, np.zeros((0, 3))) is None

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
-from scipy.ndimage import map_coordinates
+from scipy.ndimage import map_coordinates, median_filter
 
 from conftest import rim_distance_px, true_cone
 from probe.detect import Blob, find_blobs
-from probe.edges import _window_half, rim_edges
-from probe.render import RenderSettings, Sphere, render_view
+from probe.edges import (_BAND_HALF, _BAND_KERNEL, _BAND_ROW_HALF, _argsort_stable, _band_spans, _mask_bbox,
+                         _mask_runs, _median, _pseudo_angle, _smooth_along, _window_half, rim_edges)
+from probe.render import Occluder, RenderSettings, Sphere, render_view
 
 # Blur-free partial-area edges are exact up to the 16 x 16 supersampled coverage.
 EDGE_EXACT_TOL_PX = 0.005
@@ -22,6 +24,10 @@ SCATTER_RATIO_BOUNDS = (0.7, 1.5)
 # The mid-level crossing along the normal is a coarser, independent estimate of the same edge.
 CROSS_METHOD_MEDIAN_PX = 0.03
 CROSS_METHOD_MAX_PX = 0.1
+# The compiled path against the straightforward one: the same edge pixels, window sums that are exact
+# either way, so the points, normals and steps agree to rounding (bit for bit in practice); the
+# curvature's (1 + b^2)^1.5 is a power there and t sqrt(t) here.
+REFERENCE_TOL_PX = 1e-12
 
 MID_SPHERE = Sphere(np.array([30.0, -20.0, 300.0]), 24.0)      # r about 56 px
 SMALL_SPHERE = Sphere(np.array([3.3, -2.1, 300.0]), 8.0)       # r about 19 px
@@ -172,3 +178,227 @@ def test_subset_keeps_fields_aligned(blurred):
     assert np.array_equal(sub.points_px, edges.points_px[keep])
     assert np.array_equal(sub.normals_px, edges.normals_px[keep])
     assert np.array_equal(sub.contrast, edges.contrast[keep])
+
+
+def _reference_rim_edges(image, blob, max_blur_sigma_px=1.5, min_contrast_fraction=0.3):
+    """`rim_edges` written straight in numpy, OpenCV and scipy (the implementation before the kernel)."""
+    m = _window_half(max_blur_sigma_px)
+    pad = m + 3
+    height, width = image.shape
+    c0, r0, _, _ = blob.box
+    empty = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+    rows_any = np.flatnonzero(blob.mask.any(axis=1))
+    cols_any = np.flatnonzero(blob.mask.any(axis=0))
+    if rows_any.size == 0:
+        return empty
+    reach = _BAND_HALF + pad
+    e0, f0 = max(c0 + int(cols_any[0]) - reach, 0), max(r0 + int(rows_any[0]) - reach, 0)
+    e1, f1 = min(c0 + int(cols_any[-1]) + 1 + reach, width), min(r0 + int(rows_any[-1]) + 1 + reach, height)
+    roi = image[f0:f1, e0:e1].astype(np.float64)
+    mask = np.zeros(roi.shape, dtype=np.uint8)
+    c1, r1 = c0 + blob.mask.shape[1], r0 + blob.mask.shape[0]
+    ya, yb, xa, xb = max(f0, r0), min(f1, r1), max(e0, c0), min(e1, c1)
+    mask[ya - f0:yb - f0, xa - e0:xb - e0] = blob.mask[ya - r0:yb - r0, xa - c0:xb - c0]
+    band = cv2.subtract(cv2.dilate(mask, _BAND_KERNEL), cv2.erode(mask, _BAND_KERNEL))
+    smooth = cv2.GaussianBlur(roi.astype(np.float32), (0, 0), 1.0)
+    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3)
+    mag = cv2.magnitude(gx, gy)
+    band_rows, band_cols = np.nonzero(band)
+    if band_rows.size == 0:
+        return empty
+    band_mag = mag[band_rows, band_cols]
+    lo_r, hi_r = max(r0, pad) - f0, min(r1, height - pad) - f0
+    lo_c, hi_c = max(c0, pad) - e0, min(c1, width - pad) - e0
+    ok = ((band_mag > 0.25 * band_mag.max()) & (band_rows >= lo_r) & (band_rows < hi_r)
+          & (band_cols >= lo_c) & (band_cols < hi_c))
+    rr, cc, mm = band_rows[ok], band_cols[ok], band_mag[ok]
+    vertical = np.abs(gy[rr, cc]) >= np.abs(gx[rr, cc])
+    pick_v = vertical & (mm >= mag[rr - 1, cc]) & (mm > mag[rr + 1, cc])
+    pick_h = ~vertical & (mm >= mag[rr, cc - 1]) & (mm > mag[rr, cc + 1])
+    order_h = np.lexsort((rr[pick_h], cc[pick_h]))
+    rows = np.concatenate([rr[pick_v], cc[pick_h][order_h]])
+    cols = np.concatenate([cc[pick_v], rr[pick_h][order_h]])
+    transposed = np.arange(rows.size) >= np.count_nonzero(pick_v)
+    if rows.size == 0:
+        return empty
+    # Window lines (N, 5, 2m + 1): down the rows for row-wise picks, along the columns for the rest.
+    along, across = np.arange(-m, m + 1)[None, None, :], np.arange(-2, 3)[None, :, None]
+    r_idx = np.where(transposed[:, None, None], cols[:, None, None] + across, rows[:, None, None] + along)
+    c_idx = np.where(transposed[:, None, None], rows[:, None, None] + along, cols[:, None, None] + across)
+    block = roi[r_idx, c_idx]
+    sums = block[:, 1:4, :].sum(axis=2)
+    level_a = 0.1 * block[:, :, :2].sum(axis=(1, 2))
+    level_b = 0.1 * block[:, :, -2:].sum(axis=(1, 2))
+    diffs = np.diff(block[:, 2, :], axis=1)
+    pos = np.arange(-m, m) + 0.5
+    total, first, second = diffs.sum(axis=1), diffs @ pos, diffs @ (pos * pos)
+    flat = total == 0
+    mean = first / np.where(flat, 1.0, total)
+    spread = np.where(flat, 0.0, second / np.where(flat, 1.0, total) - mean * mean)
+    inside_is_a = np.abs(level_a - blob.inside_level) < np.abs(level_b - blob.inside_level)
+    inside, outside = np.where(inside_is_a, level_a, level_b), np.where(inside_is_a, level_b, level_a)
+    x_px, y_px = np.where(transposed, rows, cols) + e0, np.where(transposed, cols, rows) + f0
+    order = np.argsort(np.arctan2(y_px - blob.centre_px[1], x_px - blob.centre_px[0]), kind="stable")
+
+    def smooth_along(values, half=15):
+        if values.size < 2 * half + 1:
+            return values
+        med = median_filter(values, size=2 * half + 1, mode="wrap")
+        resid = np.abs(values - med)
+        return np.where(resid < 4 * (1.4826 * np.median(resid) + 1e-9), med, values)
+
+    inside[order] = smooth_along(inside[order])
+    outside[order] = smooth_along(outside[order])
+    level_a, level_b = np.where(inside_is_a, inside, outside), np.where(inside_is_a, outside, inside)
+    diff = level_a - level_b
+    ok = np.abs(diff) > 1e-9
+    h = (sums.T - (level_a + level_b) * (m + 0.5)) / np.where(ok, diff, 1.0)
+    c = 0.5 * (h[0] + h[2] - 2 * h[1])
+    slope = 0.5 * (h[2] - h[0])
+    offset = h[1] - c / 12.0
+    curv = 2 * c / (1 + slope * slope) ** 1.5
+    keep = ok & (np.abs(offset) <= 1.0) & (np.abs(slope) <= 1.2) & (np.abs(curv) < 0.5)
+    b2 = slope[keep] ** 2
+    blur_var = max(float(np.median((spread[keep] - (b2 + 2) / 12.0) / (1 + b2))), 0.0) if keep.any() else 0.0
+    norm = np.hypot(slope, 1.0)
+    sign = np.where(inside_is_a, 1.0, -1.0)
+    nx, ny = -slope / norm * sign, sign / norm
+    y_edge, x_edge = rows + offset, cols.astype(np.float64)
+    x_edge, y_edge = np.where(transposed, y_edge, x_edge), np.where(transposed, x_edge, y_edge)
+    nx, ny = np.where(transposed, ny, nx), np.where(transposed, nx, ny)
+    step = np.abs(level_a - level_b)
+    keep &= step >= min_contrast_fraction * abs(blob.inside_level - blob.outside_level)
+    shift = blur_var / (2.0 * max(blob.radius_px, 1.0))
+    points = np.column_stack([x_edge + e0 + shift * nx, y_edge + f0 + shift * ny])
+    return points[keep], np.column_stack([nx, ny])[keep], step[keep], curv[keep]
+
+
+def _occluded_image(camera):
+    truth = render_view(camera, [MID_SPHERE], settings=RenderSettings(noise_dn=0.0)).truths[0]
+    r_px = camera.focal_px * np.tan(truth.half_angle_rad)
+    n = np.array([np.cos(np.radians(30)), np.sin(np.radians(30))])
+    t = np.array([-n[1], n[0]])
+    p0 = truth.centre_px + n * r_px * np.cos(np.radians(54))
+    poly = np.array([p0 - 200 * t, p0 + 200 * t, p0 + 200 * t + 150 * n, p0 - 200 * t + 150 * n])
+    return render_view(camera, [MID_SPHERE], occluders=[Occluder(poly)], rng=np.random.default_rng(3)).image
+
+
+@pytest.mark.parametrize("case", ["noisy_8bit", "sharp_16bit", "noisy_16bit", "dark", "occluded", "small_blurred"])
+def test_compiled_path_equals_reference(small_camera, case):
+    """Rendered spheres of every kind: the kernel gives the straightforward implementation's edges."""
+    rng = np.random.default_rng(7)
+    polarity = "dark" if case == "dark" else "bright"
+    if case == "occluded":
+        image = _occluded_image(small_camera)
+    else:
+        settings, sphere = {
+            "noisy_8bit": (RenderSettings(noise_dn=2.0), MID_SPHERE),
+            "sharp_16bit": (RenderSettings(bit_depth=16, noise_dn=0.0, blur_sigma_px=0.0), MID_SPHERE),
+            "noisy_16bit": (RenderSettings(bit_depth=16, noise_dn=40.0), MID_SPHERE),
+            "dark": (RenderSettings(background=0.85, foreground=0.12), MID_SPHERE),
+            "small_blurred": (RenderSettings(blur_sigma_px=1.5), SMALL_SPHERE),
+        }[case]
+        image = render_view(small_camera, [sphere], settings=settings, rng=rng).image
+    blobs = find_blobs(image, polarity=polarity)
+    assert len(blobs) == 1
+    for options in ({}, {"max_blur_sigma_px": 0.8, "min_contrast_fraction": 0.5}):
+        edges = rim_edges(image, blobs[0], **options)
+        points, normals, step, curvature = _reference_rim_edges(image, blobs[0], **options)
+        assert len(edges) == len(points) > 50
+        np.testing.assert_allclose(edges.points_px, points, rtol=0, atol=REFERENCE_TOL_PX)
+        np.testing.assert_allclose(edges.normals_px, normals, rtol=0, atol=REFERENCE_TOL_PX)
+        np.testing.assert_allclose(edges.contrast, step, rtol=0, atol=REFERENCE_TOL_PX)
+        np.testing.assert_allclose(edges.curvature_per_px, curvature, rtol=0, atol=REFERENCE_TOL_PX)
+
+
+def _ring_blob(box, mask, centre):
+    return Blob(centre_px=np.asarray(centre, dtype=np.float64), radius_px=70.0, box=box, mask=mask,
+                polarity="bright", inside_level=200.0, outside_level=40.0, solidity=0.7, touches_border=False)
+
+
+def test_compiled_path_equals_reference_on_odd_masks():
+    """A ring (rows with two runs, a hole), masks of 255 and bool, a mask that leaves the image, a float image."""
+    yy, xx = np.mgrid[0:300, 0:300]
+    inside = (np.hypot(xx - 150.3, yy - 140.7) < 70) & (np.hypot(xx - 150.3, yy - 140.7) > 30)
+    rng = np.random.default_rng(5)
+    ring = np.clip(np.where(inside, 200, 40) + rng.normal(0, 2, inside.shape), 0, 255).astype(np.uint8)
+    mask = inside[50:240, 40:260]
+    cases = [(ring, _ring_blob((40, 50, 260, 240), mask.astype(np.uint8), (150.3, 140.7))),
+             (ring, _ring_blob((40, 50, 260, 240), mask.astype(np.uint8) * 255, (150.3, 140.7))),
+             (ring, _ring_blob((40, 50, 260, 240), mask, (150.3, 140.7))),
+             (ring.astype(np.float64) + 0.25, _ring_blob((40, 50, 260, 240), mask.astype(np.uint8), (150.3, 140.7))),
+             (ring[60:, 75:].copy(), _ring_blob((-35, -10, 185, 180), mask.astype(np.uint8), (75.3, 80.7)))]
+    for image, blob in cases:
+        edges = rim_edges(image, blob)
+        points, normals, step, _ = _reference_rim_edges(image, blob)
+        assert len(edges) == len(points) > 100
+        np.testing.assert_allclose(edges.points_px, points, rtol=0, atol=REFERENCE_TOL_PX)
+        np.testing.assert_allclose(edges.normals_px, normals, rtol=0, atol=REFERENCE_TOL_PX)
+        np.testing.assert_allclose(edges.contrast, step, rtol=0, atol=REFERENCE_TOL_PX)
+
+
+def test_band_is_dilation_minus_erosion():
+    """The band from the mask's runs is OpenCV's dilate - erode, also where it meets the region's border."""
+    rng = np.random.default_rng(11)
+    for trial in range(60):
+        h, w = rng.integers(8, 70, 2)
+        region = np.zeros((h, w), np.uint8)
+        for _ in range(rng.integers(1, 5)):
+            y0, x0 = rng.integers(-5, h), rng.integers(-5, w)
+            cv2.ellipse(region, (int(x0), int(y0)), (int(rng.integers(1, 25)), int(rng.integers(1, 25))),
+                        float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        if trial % 3 == 0:
+            region[rng.random((h, w)) < 0.05] ^= 1  # speckle: many runs per row, holes
+        expected = cv2.subtract(cv2.dilate(region, _BAND_KERNEL), cv2.erode(region, _BAND_KERNEL)) > 0
+        bx, by, bw, bh = _mask_bbox(region)
+        assert (bx, by, bw, bh) == cv2.boundingRect(region)
+        band = np.zeros((h, w), bool)
+        if bw > 0:
+            ptr, lo, hi = _mask_runs(region, bx, by, bw, bh, 0, 0, h)
+            rows, starts, ends = _band_spans(ptr, lo, hi, w, _BAND_ROW_HALF)
+            assert np.all(np.diff(rows * w + starts) > 0)  # row-major, disjoint
+            for y, a, b in zip(rows, starts, ends):
+                band[y, a:b] = True
+        assert np.array_equal(band, expected)
+
+
+def test_running_median_and_selection():
+    rng = np.random.default_rng(2)
+    for values in (rng.normal(size=400), np.round(rng.normal(216.8, 0.1, 300), 1), rng.integers(0, 3, 97) * 1.0,
+                   rng.normal(size=31)):
+        med = median_filter(values, size=31, mode="wrap")
+        resid = np.abs(values - med)
+        expected = np.where(resid < 4 * (1.4826 * np.median(resid) + 1e-9), med, values)
+        assert np.array_equal(_smooth_along(values, 15), expected)
+        assert _median(values) == np.median(values)
+        assert _median(values[:-1]) == np.median(values[:-1])
+    short = rng.normal(size=30)
+    assert np.array_equal(_smooth_along(short, 15), short)
+
+
+def test_stable_order_round_the_centre():
+    """The pseudo-angle orders points as atan2 does; the bucket sort is np.argsort's stable sort."""
+    rng = np.random.default_rng(4)
+    d = rng.integers(-80, 81, (500, 2)) - np.array([0.37, -0.21])
+    keys = np.array([_pseudo_angle(dx, dy) for dx, dy in d])
+    assert np.array_equal(np.argsort(keys, kind="stable"), np.argsort(np.arctan2(d[:, 1], d[:, 0]), kind="stable"))
+    assert _pseudo_angle(-3.0, 0.0) == 2.0 and _pseudo_angle(0.0, 0.0) == 0.0
+    for keys in (rng.normal(size=400), rng.integers(0, 5, 300) * 1.0, np.zeros(7), np.zeros(0)):
+        assert np.array_equal(_argsort_stable(keys), np.argsort(keys, kind="stable"))
+
+
+def test_empty_or_outside_mask_gives_no_edge_points():
+    image = np.full((200, 200), 40, dtype=np.uint8)
+    image[80:120, 80:120] = 200
+    empty = Blob(centre_px=np.array([100.0, 100.0]), radius_px=10.0, box=(70, 70, 130, 130),
+                 mask=np.zeros((60, 60), np.uint8), polarity="bright", inside_level=200.0, outside_level=40.0,
+                 solidity=1.0, touches_border=False)
+    outside = Blob(centre_px=np.array([-50.0, 100.0]), radius_px=10.0, box=(-90, 70, -30, 130),
+                   mask=np.ones((60, 60), np.uint8), polarity="bright", inside_level=200.0, outside_level=40.0,
+                   solidity=1.0, touches_border=True)
+    for blob in (empty, outside):
+        edges = rim_edges(image, blob)
+        assert len(edges) == 0
+        assert edges.points_px.shape == (0, 2) and edges.normals_px.shape == (0, 2)
+        assert edges.contrast.shape == (0,) and edges.curvature_per_px.shape == (0,)

@@ -8,18 +8,22 @@ uncertainty the tracker itself reports.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from calibration.probe_file import ProbeGeometry, load_probe, write_probe
 from calibration.probe_geometry import ProbeCalibrationError, SphereObservations, calibrate_layout
 from calibration.rig import write_rig
-from conftest import REPO, make_rig
+from conftest import REPO, make_rig, tangent_circle_world, unit
 from measure.cli import main
 from measure.simulate import facing_pose, pivot_poses, probe_spheres, random_poses, write_sequence
-from probe.pose import PoseOptions, fit_rigid, track_frame
+from probe.pose import (Candidate, PoseOptions, _refine, _rim_normal, _RimRays, _sphere_centres, _turn_left, fit_rigid,
+                        pose_from_assignment, rotation_from_vector, sphere_pair, track_frame)
 from probe.render import RenderSettings, Sphere, render_rig
+from probe.stereo import fit_sphere_to_rims, rim_residuals
 
 PROBE = load_probe(REPO / "configs" / "probe.toml")
 RIG = make_rig()
@@ -66,6 +70,25 @@ def test_fit_rigid_never_reflects():
 def test_fit_rigid_bad_shapes(shape):
     with pytest.raises(ValueError, match="shape|N>=3"):
         fit_rigid(np.zeros(shape), np.zeros(shape))
+
+
+def test_fit_rigid_bad_weights():
+    with pytest.raises(ValueError, match="one weight per point"):
+        fit_rigid(np.eye(3), np.eye(3), np.ones(4))
+
+
+def test_fit_rigid_matches_scipy_on_noisy_points():
+    """Cross-method: the weighted Kabsch fit vs scipy's Wahba solution on the centred points."""
+    rng = np.random.default_rng(7)
+    pose = _pose()
+    model = rng.normal(size=(5, 3)) * 30
+    measured = model @ pose[:3, :3].T + pose[:3, 3] + rng.normal(scale=0.05, size=(5, 3))
+    weights = rng.uniform(0.5, 2.0, 5)
+    fit = fit_rigid(model, measured, weights)
+    w = weights / weights.sum()
+    rot, _ = Rotation.align_vectors(measured - w @ measured, model - w @ model, weights=weights)
+    assert np.abs(fit[:3, :3] - rot.as_matrix()).max() < 1e-12
+    assert np.abs(fit[:3, 3] - (w @ measured - rot.as_matrix() @ (w @ model))).max() < 1e-10
 
 
 # ------------------------------------------------------------------------ per-frame stage
@@ -137,6 +160,182 @@ def test_tracking_needs_two_views(frame):
     _, images = frame
     with pytest.raises(ValueError, match="2 or more"):
         track_frame(RIG, images[:1], PROBE)
+
+
+# ------------------------------------------------- the compiled rim solvers against numpy references
+# The kernels accumulate J^T J ray by ray in another order than numpy: they agree to rounding,
+# amplified a little by the solves.
+KERNEL_MM = 1e-9
+KERNEL_PX = 1e-9
+KERNEL_COV_REL = 1e-6
+
+
+@pytest.fixture(scope="module")
+def located(frame):
+    """The frame's pose, its candidates (seeded by `sphere_pair` as the tracker seeds them) and the
+    probe sphere of each."""
+    _, images = frame
+    result, _ = track_frame(RIG, images, PROBE)
+    assert result
+    candidates, model_index = [], []
+    for use in result.spheres:
+        (name_a, si), (name_b, sj) = use.views.items()
+        centre, diameter = sphere_pair(RIG.camera(name_a), RIG.camera(name_b), si, sj)
+        candidates.append(Candidate(centre, diameter, use.views, frozenset()))
+        model_index.append(use.index)
+    return result, candidates, np.array(model_index)
+
+
+def _rim_terms(views):
+    """(camera, world rays of the inliers) of each view of one sphere."""
+    out = []
+    for name, view in views.items():
+        cam = RIG.camera(name)
+        out.append((cam, view.rays_cam[view.fit.inliers] @ cam.rotation))
+    return out
+
+
+def _reference_refine(candidates, model_index, pose, iterations=15):
+    """Gauss-Newton on the pose with `rim_residuals` and an explicit N x 6 Jacobian."""
+    model = PROBE.sphere_centres_probe_mm[model_index]
+    radii = 0.5 * PROBE.sphere_diameters_mm[model_index]
+    for _ in range(iterations):
+        rows, res = [], []
+        for k, cand in enumerate(candidates):
+            arm = pose[:3, :3] @ model[k]
+            for cam, rays in _rim_terms(cand.views):
+                r, d_c, _ = rim_residuals(rays, cam.centre_world_mm, cam.focal_px, arm + pose[:3, 3], radii[k])
+                rows.append(np.hstack([np.cross(arm, d_c), d_c]))
+                res.append(r)
+        jac, r = np.vstack(rows), np.concatenate(res)
+        delta = np.linalg.lstsq(jac, -r, rcond=None)[0]
+        pose = pose.copy()
+        pose[:3, :3] = rotation_from_vector(delta[:3]) @ pose[:3, :3]
+        pose[:3, 3] += delta[3:]
+        if np.max(np.abs(delta)) < 1e-13:
+            break
+    cov = np.linalg.inv(jac.T @ jac) * float(r @ r) / (len(r) - 6)
+    return pose, cov, float(np.sqrt(np.mean(r**2)))
+
+
+def test_sphere_centres_match_the_one_sphere_rim_fit(located):
+    """Cross-method: the all-spheres kernel vs `fit_sphere_to_rims` (lstsq) sphere by sphere."""
+    _, candidates, model_index = located
+    radii = 0.5 * PROBE.sphere_diameters_mm[model_index]
+    seeds = np.array([c.centre_world_mm for c in candidates])
+    centres, covs = _sphere_centres(_RimRays.of(RIG, [c.views for c in candidates]), seeds, radii)
+    for k, cand in enumerate(candidates):
+        cams, rays = zip(*_rim_terms(cand.views))
+        ref = fit_sphere_to_rims(list(cams), list(rays), centre_world_mm=seeds[k], radius_mm=radii[k],
+                                 fit_radius=False)
+        assert np.abs(centres[k] - ref.centre_world_mm).max() < KERNEL_MM
+        assert np.abs(covs[k] - ref.cov_centre_world_mm2).max() < KERNEL_COV_REL * np.abs(covs[k]).max()
+
+
+def test_refinement_matches_the_numpy_reference(located):
+    result, candidates, model_index = located
+    rim = _RimRays.of(RIG, [c.views for c in candidates])
+    # From a start 0.2 mm and a few mrad away, so that several steps are taken.
+    start = result.world_from_probe.copy()
+    start[:3, :3] = rotation_from_vector(np.array([2e-3, -1e-3, 1.5e-3])) @ start[:3, :3]
+    start[:3, 3] += [0.2, -0.1, 0.15]
+    pose, cov, rms = _refine(rim, model_index, PROBE, start)
+    ref_pose, ref_cov, ref_rms = _reference_refine(candidates, model_index, start)
+    assert np.abs(pose - ref_pose).max() < KERNEL_MM
+    assert np.abs(cov - ref_cov).max() < KERNEL_COV_REL * np.abs(ref_cov).max()
+    assert abs(rms - ref_rms) < KERNEL_PX
+    # And the refinement the search ran is this one, from wherever it started.
+    assert np.abs(pose - result.world_from_probe).max() < KERNEL_MM
+
+
+@pytest.mark.parametrize("offset_mm", [0.0, 8.0], ids=["at the fit", "far (atan2 branch)"])
+def test_rim_normal_equations_match_rim_residuals(located, offset_mm):
+    """The one-pass sums equal those of `rim_residuals`, near the fit (the series for atan) and far
+    from it (residuals past 0.01 f take atan2)."""
+    result, candidates, model_index = located
+    rim = _RimRays.of(RIG, [c.views for c in candidates])
+    radii = 0.5 * PROBE.sphere_diameters_mm[model_index]
+    centres = np.array([u.centre_world_mm for u in result.spheres]) + offset_mm * np.array([0.6, 0.0, 0.8])
+    n = len(candidates)
+    normal, rhs, sum_sq, count = np.empty((n, 6)), np.empty((n, 3)), np.empty(n), np.empty(n, dtype=np.int64)
+    _rim_normal(rim.rays_world, rim.term_start, rim.term_sphere, rim.term_origin_world_mm, rim.term_focal_px,
+                centres, radii, normal, rhs, sum_sq, count)
+    largest = 0.0
+    for k, cand in enumerate(candidates):
+        res, jac = [], []
+        for cam, rays in _rim_terms(cand.views):
+            r, d_c, _ = rim_residuals(rays, cam.centre_world_mm, cam.focal_px, centres[k], radii[k])
+            res.append(r)
+            jac.append(d_c)
+        r, d = np.concatenate(res), np.vstack(jac)
+        largest = max(largest, np.abs(r).max() / RIG.cameras[0].focal_px)
+        jtj = d.T @ d
+        assert count[k] == len(r)
+        assert np.abs(normal[k] - jtj[np.triu_indices(3)]).max() < 1e-10 * np.abs(jtj).max()
+        assert np.abs(rhs[k] - d.T @ r).max() < 1e-10 * (np.abs(d).max() * np.abs(r).sum())
+        assert abs(sum_sq[k] - r @ r) < 1e-10 * (r @ r) + 1e-20
+    assert (largest > 0.01) == (offset_mm > 0)
+
+
+def test_pose_from_exact_rims_is_exact(frame, located):
+    """Noise-free: each view's rays replaced by the exact tangent circle of the sphere in the true pose."""
+    pose, _ = frame
+    _, candidates, model_index = located
+    exact = []
+    for cand, j in zip(candidates, model_index):
+        centre = pose[:3, :3] @ PROBE.sphere_centres_probe_mm[j] + pose[:3, 3]
+        views = {}
+        for name, view in cand.views.items():
+            cam = RIG.camera(name)
+            rim = tangent_circle_world(cam.centre_world_mm, centre, PROBE.sphere_diameters_mm[j] / 2, 90)
+            rays_cam = unit(rim - cam.centre_world_mm) @ cam.rotation.T
+            views[name] = replace(view, rays_cam=rays_cam, fit=replace(view.fit, inliers=np.ones(90, dtype=bool)))
+        exact.append(Candidate(centre + [0.3, -0.2, 0.4], cand.diameter_mm, views, frozenset()))
+    result = pose_from_assignment(RIG, exact, model_index, PROBE)
+    assert result.status == "ok"
+    assert np.abs(result.world_from_probe - pose).max() < EXACT_MM
+    assert np.linalg.norm(result.tip_world_mm - _tip(pose)) < EXACT_MM
+    assert result.rms_mm < EXACT_MM and result.rim_rms_px < KERNEL_PX
+
+
+def test_rotation_kernel_matches_rotation_from_vector():
+    rot = rotation_from_vector(np.array([0.3, -0.2, 0.5]))
+    for w in ([0.1, 0.2, -0.3], [1e-16, -2e-16, 3e-17], [0.0, 0.0, 0.0], [2.0, -1.0, 0.5]):
+        out = np.empty((3, 3))
+        _turn_left(rot, *w, out)
+        assert np.abs(out - rotation_from_vector(np.array(w)) @ rot).max() < 1e-15
+
+
+def test_pose_from_assignment_is_the_search_result(located):
+    result, candidates, model_index = located
+    again = pose_from_assignment(RIG, candidates, model_index, PROBE)
+    assert again.status == "ok"
+    assert np.abs(again.world_from_probe - result.world_from_probe).max() < KERNEL_MM
+    assert np.abs(again.tip_world_mm - result.tip_world_mm).max() < KERNEL_MM
+    # The tip's covariance is the pose's carried through d tip = -[R p]x dw + dt.
+    arm = again.world_from_probe[:3, :3] @ PROBE.tip_probe_mm
+    skew = np.array([[0, -arm[2], arm[1]], [arm[2], 0, -arm[0]], [-arm[1], arm[0], 0]])
+    jac = np.hstack([-skew, np.eye(3)])
+    assert np.abs(again.cov_tip_world_mm2 - jac @ again.cov_pose @ jac.T).max() < 1e-12 * np.abs(
+        again.cov_tip_world_mm2).max()
+    plain = pose_from_assignment(RIG, candidates, model_index, PROBE, options=PoseOptions(refine=False))
+    assert plain.cov_pose is None and np.isnan(plain.rim_rms_px) and np.all(np.isnan(plain.cov_tip_world_mm2))
+    assert np.abs(plain.tip_world_mm - again.tip_world_mm).max() < 0.05
+
+
+def test_pose_from_assignment_degenerate_input(located):
+    _, candidates, model_index = located
+    with pytest.raises(ValueError, match="3 or more"):
+        pose_from_assignment(RIG, candidates[:2], model_index[:2], PROBE)
+    with pytest.raises(ValueError, match="per candidate"):
+        pose_from_assignment(RIG, candidates, model_index[:-1], PROBE)
+    # A sphere left without inlier rays: its centre is undetermined, and that is said.
+    blind = {name: replace(view, fit=replace(view.fit, inliers=np.zeros_like(view.fit.inliers)))
+             for name, view in candidates[1].views.items()}
+    broken = list(candidates)
+    broken[1] = replace(candidates[1], views=blind)
+    with pytest.raises(np.linalg.LinAlgError, match=f"sphere {model_index[1]}"):
+        pose_from_assignment(RIG, broken, model_index, PROBE)
 
 
 def test_tip_covariance_matches_the_scatter():

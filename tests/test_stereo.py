@@ -12,7 +12,7 @@ from conftest import tangent_circle_world, unit
 from probe.centre import fit_centre
 from probe.frame import locate_spheres
 from probe.render import RenderSettings, Sphere, render_rig, sphere_truth
-from probe.stereo import fit_sphere_to_rims, match_views, triangulate
+from probe.stereo import fit_sphere_to_rims, match_views, pair_agreement, triangulate
 
 EXACT_MM = 1e-9
 EXACT_PX = 1e-9
@@ -187,6 +187,29 @@ def test_rim_fit_too_few_rays_is_refused(small_rig):
 def _observations(camera, spheres):
     truths = [sphere_truth(camera, s) for s in spheres]
     return [t.centre_px for t in truths], [camera.focal_px * np.tan(t.half_angle_rad) for t in truths]
+
+
+def test_pair_agreement_on_exact_centre_rays(small_rig):
+    cameras = list(small_rig)
+    sphere = SPHERES[0]
+    truths = [sphere_truth(c, sphere) for c in cameras]
+    rays = [c.rays_world(t.centre_px)[0] for c, t in zip(cameras, truths)]
+    radii = [c.focal_px * np.tan(t.half_angle_rad) for c, t in zip(cameras, truths)]
+
+    def agree(rays=rays, centres=[t.centre_px for t in truths], radii=radii):
+        return pair_agreement(cameras[0], cameras[1], rays[0], rays[1], centres[0], centres[1], radii[0], radii[1],
+                              tol_a_px=3.0, tol_b_px=3.0, size_tol=0.05)
+
+    point, e_a, e_b = agree()
+    assert isinstance(point, np.ndarray) and point.shape == (3,)
+    assert np.abs(point - sphere.centre_world_mm).max() < EXACT_MM
+    assert e_a < EXACT_PX and e_b < EXACT_PX
+    # Each test on its own refuses: the size, the epipolar error in either view, a point behind.
+    assert agree(radii=[radii[0], 1.2 * radii[1]]) is None
+    assert agree(centres=[truths[0].centre_px + [0.0, 4.0], truths[1].centre_px]) is None
+    assert agree(centres=[truths[0].centre_px, truths[1].centre_px - [4.0, 0.0]]) is None
+    behind = np.array([75.0, 0.0, -300.0])
+    assert agree(rays=[unit(behind - c.centre_world_mm) for c in cameras]) is None
 
 
 def test_match_views_pairs_three_spheres(small_rig):
