@@ -737,10 +737,15 @@ def _k_ransac(rays, n0, d0, f, tol2, samples, consensus):
             continue
         # Angular residuals to first order, (cos(theta) - u . a) / sin(theta).
         scale = _k_div(f, math.sin(half))
+        # Scores only grow: a sample already past the best one is dropped unfinished, which changes
+        # no choice (the finite rays give no NaN to stop on).
         score = 0.0
-        for r in range(n):
-            res = (d - (rays[r, 0] * m0 + rays[r, 1] * m1 + rays[r, 2] * m2)) * scale
-            score += min(res * res, tol2)
+        for start in range(0, n, 64):
+            for r in range(start, min(start + 64, n)):
+                res = (d - (rays[r, 0] * m0 + rays[r, 1] * m1 + rays[r, 2] * m2)) * scale
+                score += min(res * res, tol2)
+            if score >= sample_score:
+                break
         if score != score:
             sample_score = np.nan
             break

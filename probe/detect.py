@@ -92,9 +92,12 @@ def background_and_noise(small: np.ndarray) -> tuple[float, float]:
 
     Both from histograms (no sort of the pixels). The noise comes from differences because a
     large uniform object (an occluder, a backdrop) makes the image's own spread bimodal; the
-    MAD of horizontal neighbours' differences, over sqrt(2), sees only the noise.
+    MAD of horizontal neighbours' differences, over sqrt(2), sees only the noise. Every fourth row
+    is plenty for two order statistics of millions of pixels, at a quarter of the time.
     """
     bins = 256 if small.dtype == np.uint8 else 65536
+    if small.shape[0] >= 256:
+        small = small[::4]
     hist = cv2.calcHist([small], [0], None, [bins], [0, bins]).ravel()
     values = np.flatnonzero(hist)
     bg = _median_of_histogram(values, hist[values])
@@ -177,7 +180,8 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
                 brighter: list[tuple] = []
                 if depth < 3:
                     values = sign * (small[y0 + y:y0 + y + h, x0 + x:x0 + x + w][region > 0] - bg)
-                    higher = 0.5 * float(np.percentile(values, 95))
+                    p95, p995 = np.percentile(values, [95, 99.5])
+                    higher = 0.5 * float(p95)
                     if higher > level + step:
                         inner = search(x0 + x, y0 + y, x0 + x + w, y0 + y + h, higher, depth + 1)
                         # The split only counts if it removed a real part of the region.
@@ -187,7 +191,7 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
                     # A small sphere inside a large dimmer region (an occluder filling most of it)
                     # barely moves the 95th percentile: split at half the region's peak as well. What
                     # the region itself gives stays too; the rim fit rejects outlines that are no rim.
-                    peak = 0.5 * float(np.percentile(values, 99.5))
+                    peak = 0.5 * float(p995)
                     if not inner and peak > max(level, higher) + step:
                         brighter = [b for b in search(x0 + x, y0 + y, x0 + x + w, y0 + y + h, peak, depth + 1)
                                     if np.pi * (b[1] / factor) ** 2 < 0.5 * area]
@@ -250,30 +254,16 @@ def _levels_kernel(roi, bins, bright, q):
         n += 2
     border.sort()
     outside = 0.5 * (float(border[(n - 1) // 2]) + float(border[n // 2]))
-    # Only the pixels beyond the outside level are counted, into interleaved histograms (8-bit) so
-    # that neighbouring pixels' increments do not wait on each other.
-    ways = 4 if bins <= 256 else 1
-    parts = np.zeros((ways, bins), dtype=np.int64)
-    if bright:
-        lim = int(np.floor(outside)) + 1  # v > outside
-        for r in range(h):
-            for c in range(w):
-                v = roi[r, c]
-                if v >= lim:
-                    parts[c % ways, v] += 1
-    else:
-        lim = int(np.ceil(outside)) - 1  # v < outside
-        for r in range(h):
-            for c in range(w):
-                v = roi[r, c]
-                if v <= lim:
-                    parts[c % ways, v] += 1
-    hist = parts[0]
-    for k in range(1, ways):
-        hist += parts[k]
+    # Every pixel into the histogram: a test per pixel against a level in the noise costs more.
+    hist = np.zeros(bins, dtype=np.int64)
+    for r in range(h):
+        row = roi[r]
+        for c in range(w):
+            hist[row[c]] += 1
     # The pixels beyond the outside level, in increasing order of value.
+    first, last = (int(np.floor(outside)) + 1, bins) if bright else (0, int(np.ceil(outside)))
     total = 0
-    for v in range(bins):
+    for v in range(first, last):
         total += hist[v]
     if total == 0:
         return False, outside, 0.0
@@ -281,7 +271,7 @@ def _levels_kernel(roi, bins, bright, q):
     pos = np.float32(q) * np.float32(total - 1)
     k_lo, k_hi = np.floor(pos), np.ceil(pos)
     lo, hi, seen = -1, -1, 0
-    for v in range(bins):
+    for v in range(first, last):
         if hist[v] == 0:
             continue
         seen += hist[v]

@@ -215,6 +215,7 @@ class ProbeTracker:
         default = max(set(polarities.values()), key=list(polarities.values()).count) if polarities else "bright"
         groups: dict[tuple, tuple[Blob, list[int]]] = {}
         missing: set[int] = set()
+        memo: dict = {}
         for j in range(len(radii)):
             if not ahead[j] or rims[j * _RIM_SAMPLES:(j + 1) * _RIM_SAMPLES, 2].min() <= 0:
                 continue
@@ -235,8 +236,11 @@ class ProbeTracker:
                 moved = (max(c0 + du, 0), max(r0 + dv, 0), min(c1 + du, cam.width), min(r1 + dv, cam.height))
                 if moved[2] - moved[0] >= 3 and moved[3] - moved[1] >= 3:
                     start = moved
-            blob = blob_in_box(image, start, polarities.get(j, default), min_radius_px=self.min_radius_px,
-                               near_px=np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)]))
+            polarity = polarities.get(j, default)
+            blob = _holding(groups, centre_px[j], polarity)
+            if blob is None:
+                blob = blob_in_box(image, start, polarity, min_radius_px=self.min_radius_px,
+                                   near_px=np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)]), memo=memo)
             if blob is None or blob.touches_border:
                 missing.add(j)
                 continue
@@ -315,6 +319,19 @@ class ProbeTracker:
         if off.max() > self.options.distance_tol_mm or dia_off.max() > self.options.diameter_tol_mm:
             return None, "tracked spheres do not fit the probe's layout", np.inf
         return candidates, model_index, float(np.sqrt(np.mean(off**2)))
+
+
+def _holding(groups: dict, point_px: np.ndarray, polarity: str) -> Blob | None:
+    """The blob already found whose silhouette holds a predicted centre (two spheres overlapping in
+    the image: the second would settle on the same silhouette), or None."""
+    if not np.all(np.isfinite(point_px)):
+        return None
+    u, v = int(round(float(point_px[0]))), int(round(float(point_px[1])))
+    for blob, _ in groups.values():
+        c0, r0, c1, r1 = blob.box
+        if blob.polarity == polarity and c0 <= u < c1 and r0 <= v < r1 and blob.mask[v - r0, u - c0]:
+            return blob
+    return None
 
 
 def _cone_rims(axes: np.ndarray, halves: np.ndarray, count: int) -> np.ndarray:
