@@ -116,7 +116,28 @@ def _machine() -> dict:
     except OSError:
         pass
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "opencv": cv2.__version__,
-            "numpy": np.__version__, "load_average": [round(x, 2) for x in os.getloadavg()]}
+            "numpy": np.__version__, "load_average": [round(x, 2) for x in os.getloadavg()],
+            "jitter": machine_jitter()}
+
+
+def machine_jitter(runs: int = 300) -> dict:
+    """Median, 99th percentile and worst wall time, ms, of one fixed single-threaded workload of
+    about a target frame's length (ten 8-bit histograms of 1 MP) run again and again: what the
+    machine alone does to a p99."""
+    image = np.random.default_rng(0).integers(0, 256, size=(1000, 1000), dtype=np.uint8)
+    previous = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    ms = []
+    try:
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            for _ in range(10):
+                cv2.calcHist([image], [0], None, [256], [0, 256])
+            ms.append(1e3 * (time.perf_counter() - t0))
+    finally:
+        cv2.setNumThreads(previous)
+    return {"workload": "10 x calcHist of 1000x1000 uint8, one thread", "median_ms": float(np.median(ms)),
+            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(max(ms))}
 
 
 def _rss_mb() -> float:
@@ -264,8 +285,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(_json_safe(out)))
         return 0
+    jitter = machine["jitter"]
     print(f"machine: {machine['cpu']}, {machine['cores']} cores, load average {machine['load_average']} "
-          f"before, {out['machine']['load_average_after']} after")
+          f"before, {out['machine']['load_average_after']} after; a fixed one-thread workload takes "
+          f"{jitter['median_ms']:.2f} ms median, {jitter['p99_ms']:.2f} ms p99, {jitter['max_ms']:.2f} ms at worst")
     print(f"{'resolution':>11s} {'method':>9s} {'median ms':>10s} {'p99 ms':>8s} {'tip RMS mm':>11s} {'frames':>7s}")
     for c in cases:
         note = f"  ({100 * c['tracked_share']:.0f} % tracked)" if "tracked_share" in c else ""
