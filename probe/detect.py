@@ -13,6 +13,7 @@ region gets exactly the blob a full search gets.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -226,7 +227,7 @@ def find_blobs(image: np.ndarray, *, polarity: Polarity = "auto", min_radius_px:
 
 def box_around(bbox: tuple[int, int, int, int], width: int, height: int) -> tuple[int, int, int, int]:
     """The region `blob_in_box` keeps around a silhouette's bounding box ``(x, y, w, h)``, clipped."""
-    x, y, w, h = bbox
+    x, y, w, h = (int(v) for v in bbox)
     margin = int(0.15 * max(w, h)) + 10
     return (max(x - margin, 0), max(y - margin, 0), min(x + w + margin, width), min(y + h + margin, height))
 
@@ -320,20 +321,21 @@ def _settle_pass(image: np.ndarray, box: tuple[int, int, int, int], polarity: st
     """One pass of `blob_in_box`: the silhouette nearest ``target`` (default: the region's centre) and
     the region re-drawn around it; (outside, inside, contour, bounding rect, new region) or None."""
     height, width = image.shape
-    c0, r0, c1, r1 = box
+    c0, r0, c1, r1 = (int(v) for v in box)
     if c1 - c0 < 3 or r1 - r0 < 3:
         return None
     shapes = _silhouettes(image, box, polarity)
     if shapes is None or not shapes[2]:
         return None
     outside, inside, contours = shapes
-    aim = np.array([0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1)]) if target is None else target
+    # Plain floats: numpy scalars cost a microsecond an operation.
+    ax, ay = (0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1)) if target is None else (float(target[0]), float(target[1]))
     rects = [cv2.boundingRect(c) for c in contours]
 
     def distance(i: int) -> tuple[float, int]:
         """From the aim to a silhouette's box centre (ties to the larger one)."""
         x, y, w, h = rects[i]
-        return float(np.hypot(c0 + x + 0.5 * (w - 1) - aim[0], r0 + y + 0.5 * (h - 1) - aim[1])), -w * h
+        return math.hypot(c0 + x + 0.5 * (w - 1) - ax, r0 + y + 0.5 * (h - 1) - ay), -w * h
 
     pick = min(range(len(contours)), key=distance)
     x, y, w, h = rects[pick]

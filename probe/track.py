@@ -232,7 +232,7 @@ class ProbeTracker:
                 # Last frame's settled region moved with the sphere is most often this frame's too:
                 # then one pass confirms it (where it starts changes no result, only the passes).
                 (c0, r0, c1, r1), before = last[j]
-                du, dv = np.rint(centre_px[j] - before).astype(int)
+                du, dv = (int(round(float(d))) for d in centre_px[j] - before)
                 moved = (max(c0 + du, 0), max(r0 + dv, 0), min(c1 + du, cam.width), min(r1 + dv, cam.height))
                 if moved[2] - moved[0] >= 3 and moved[3] - moved[1] >= 3:
                     start = moved
@@ -336,10 +336,13 @@ def _holding(groups: dict, point_px: np.ndarray, polarity: str) -> Blob | None:
 
 def _cone_rims(axes: np.ndarray, halves: np.ndarray, count: int) -> np.ndarray:
     """Unit rays (S, count, 3) evenly around each of S cones (unit axes (S, 3), half-angles (S,) rad)."""
-    helper = np.where(np.abs(axes[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    e1 = np.cross(axes, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(axes, e1)
+    a0, a1, a2 = axes.T
+    # e1 = axis x helper, with helper x (or y near the x axis); e2 = axis x e1 (np.cross costs more).
+    near_x = np.abs(a0) >= 0.9
+    zero = np.zeros_like(a0)
+    e1 = np.where(near_x[:, None], np.column_stack([-a2, zero, a0]), np.column_stack([zero, a2, -a1]))
+    e1 /= np.sqrt(np.einsum("ij,ij->i", e1, e1))[:, None]
+    e2 = np.column_stack([a1 * e1[:, 2] - a2 * e1[:, 1], a2 * e1[:, 0] - a0 * e1[:, 2], a0 * e1[:, 1] - a1 * e1[:, 0]])
     phi = np.linspace(0, 2 * np.pi, count, endpoint=False)
     around = np.cos(phi)[None, :, None] * e1[:, None] + np.sin(phi)[None, :, None] * e2[:, None]
     return np.cos(halves)[:, None, None] * axes[:, None] + np.sin(halves)[:, None, None] * around
