@@ -128,13 +128,21 @@ def ellipse_centre_normalised(axis: np.ndarray, half_angle_rad: float) -> np.nda
 
 def rim_rays(axis: np.ndarray, half_angle_rad: float, count: int) -> np.ndarray:
     """Unit rays (count, 3) evenly around the cone, camera frame."""
-    helper = np.array([1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.array([0, 1.0, 0])
-    e1 = np.cross(axis, helper)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(axis, e1)
+    return cone_rims(np.asarray(axis, dtype=np.float64)[None], np.array([half_angle_rad], dtype=np.float64), count)[0]
+
+
+def cone_rims(axes: np.ndarray, halves: np.ndarray, count: int) -> np.ndarray:
+    """Unit rays (S, count, 3) evenly around each of S cones (unit axes (S, 3), half-angles (S,) rad)."""
+    a0, a1, a2 = axes.T
+    # e1 = axis x helper, with helper x (or y near the x axis); e2 = axis x e1 (np.cross costs more).
+    near_x = np.abs(a0) >= 0.9
+    zero = np.zeros_like(a0)
+    e1 = np.where(near_x[:, None], np.column_stack([-a2, zero, a0]), np.column_stack([zero, a2, -a1]))
+    e1 /= np.sqrt(np.einsum("ij,ij->i", e1, e1))[:, None]
+    e2 = np.column_stack([a1 * e1[:, 2] - a2 * e1[:, 1], a2 * e1[:, 0] - a0 * e1[:, 2], a0 * e1[:, 1] - a1 * e1[:, 0]])
     phi = np.linspace(0, 2 * np.pi, count, endpoint=False)
-    return (np.cos(half_angle_rad) * axis[None, :]
-            + np.sin(half_angle_rad) * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2))
+    around = np.cos(phi)[None, :, None] * e1[:, None] + np.sin(phi)[None, :, None] * e2[:, None]
+    return np.cos(halves)[:, None, None] * axes[:, None] + np.sin(halves)[:, None, None] * around
 
 
 def sphere_truth(camera: Camera, sphere: Sphere) -> SphereTruth:

@@ -36,6 +36,7 @@ from probe.detect import Blob, Workspace, blob_in_box, box_around
 from probe.locate import Rejected, SphereImage, locate_blobs
 from probe.pose import (Candidate, PoseOptions, ProbePose, _apply, fit_rigid, pose_from_assignment, sphere_pair,
                         track_frame)
+from probe.render import cone_rims
 
 log = logging.getLogger(__name__)
 
@@ -111,10 +112,8 @@ class ProbeTracker:
         """Forget the probe: the next frame is searched."""
         self._last: np.ndarray | None = None
         self._previous: np.ndarray | None = None
-        # Per view: probe sphere index -> polarity of its blob, for the spheres used in the last frame.
-        self._seen: list[dict[int, str]] = [{} for _ in self.rig.cameras]
-        # Per view: probe sphere index -> (its blob's region, its centre image px) in the last frame.
-        self._boxes: list[dict[int, tuple[tuple[int, int, int, int], np.ndarray]]] = [{} for _ in self.rig.cameras]
+        # Per view: probe sphere index -> its sphere image, for the spheres used in the last frame.
+        self._seen: list[dict[int, SphereImage]] = [{} for _ in self.rig.cameras]
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
@@ -182,10 +181,8 @@ class ProbeTracker:
 
     def _accept(self, pose: ProbePose) -> None:
         self._previous, self._last = self._last, pose.world_from_probe
-        self._seen = [{u.index: u.views[cam.name].blob.polarity for u in pose.spheres if cam.name in u.views}
+        self._seen = [{u.index: u.views[cam.name] for u in pose.spheres if cam.name in u.views}
                       for cam in self.rig.cameras]
-        self._boxes = [{u.index: (u.views[cam.name].blob.box, u.views[cam.name].centre_px) for u in pose.spheres
-                        if cam.name in u.views} for cam in self.rig.cameras]
 
     def _predict(self) -> np.ndarray:
         """The pose expected in this frame: the last one moved on by the last frame-to-frame motion."""
@@ -205,13 +202,13 @@ class ProbeTracker:
         axes = centres_cam / dist[:, None]
         halves = np.arcsin(np.minimum(radii / dist, 1.0))
         cones = [(axes[j], float(halves[j])) for j in range(len(radii))]
-        rims = np.vstack([_cone_rims(axes, halves, _RIM_SAMPLES).reshape(-1, 3), axes])
+        rims = np.vstack([cone_rims(axes, halves, _RIM_SAMPLES).reshape(-1, 3), axes])
         with np.errstate(divide="ignore", invalid="ignore"):
             px_all = cam.normalised_to_pixels(rims[:, :2] / rims[:, 2:3])
         rim_px = px_all[:-len(radii)].reshape(len(radii), _RIM_SAMPLES, 2)
         centre_px = px_all[-len(radii):]
-        last = self._boxes[k]
-        polarities = self._seen[k]
+        last = self._seen[k]
+        polarities = {j: v.blob.polarity for j, v in last.items()}
         default = max(set(polarities.values()), key=list(polarities.values()).count) if polarities else "bright"
         groups: dict[tuple, tuple[Blob, list[int]]] = {}
         missing: set[int] = set()
@@ -231,8 +228,8 @@ class ProbeTracker:
             if j in last and np.all(np.isfinite(centre_px[j])):
                 # Last frame's settled region moved with the sphere is most often this frame's too:
                 # then one pass confirms it (where it starts changes no result, only the passes).
-                (c0, r0, c1, r1), before = last[j]
-                du, dv = (int(round(float(d))) for d in centre_px[j] - before)
+                c0, r0, c1, r1 = last[j].blob.box
+                du, dv = (int(round(float(d))) for d in centre_px[j] - last[j].centre_px)
                 moved = (max(c0 + du, 0), max(r0 + dv, 0), min(c1 + du, cam.width), min(r1 + dv, cam.height))
                 if moved[2] - moved[0] >= 3 and moved[3] - moved[1] >= 3:
                     start = moved
@@ -332,20 +329,6 @@ def _holding(groups: dict, point_px: np.ndarray, polarity: str) -> Blob | None:
         if blob.polarity == polarity and c0 <= u < c1 and r0 <= v < r1 and blob.mask[v - r0, u - c0]:
             return blob
     return None
-
-
-def _cone_rims(axes: np.ndarray, halves: np.ndarray, count: int) -> np.ndarray:
-    """Unit rays (S, count, 3) evenly around each of S cones (unit axes (S, 3), half-angles (S,) rad)."""
-    a0, a1, a2 = axes.T
-    # e1 = axis x helper, with helper x (or y near the x axis); e2 = axis x e1 (np.cross costs more).
-    near_x = np.abs(a0) >= 0.9
-    zero = np.zeros_like(a0)
-    e1 = np.where(near_x[:, None], np.column_stack([-a2, zero, a0]), np.column_stack([zero, a2, -a1]))
-    e1 /= np.sqrt(np.einsum("ij,ij->i", e1, e1))[:, None]
-    e2 = np.column_stack([a1 * e1[:, 2] - a2 * e1[:, 1], a2 * e1[:, 0] - a0 * e1[:, 2], a0 * e1[:, 1] - a1 * e1[:, 0]])
-    phi = np.linspace(0, 2 * np.pi, count, endpoint=False)
-    around = np.cos(phi)[None, :, None] * e1[:, None] + np.sin(phi)[None, :, None] * e2[:, None]
-    return np.cos(halves)[:, None, None] * axes[:, None] + np.sin(halves)[:, None, None] * around
 
 
 def _labellings(views: Sequence[_ViewResult]) -> list[list[dict[int, SphereImage]]]:
