@@ -40,6 +40,7 @@ from measure.baseline import baseline_frame
 from measure.errors import UserError
 from measure.simulate import path_poses, render_probe
 from probe.render import RenderSettings
+from probe.shared import shared_empty
 from probe.track import ProbeTracker
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -62,7 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"stereo image sizes (default {RESOLUTIONS})")
     p.add_argument("--rig", help="rig file whose cameras are scaled to each size (default: configs/rig.toml)")
     p.add_argument("--probe", help="probe file (default: configs/probe.toml)")
-    p.add_argument("--workers", type=int, metavar="N", help="threads for the views (default: one per camera)")
+    p.add_argument("--parallel", choices=("processes", "threads", "none"), default="processes",
+                   help="how the tracker runs the views at once: each other view in a process of its own "
+                        "(default), a pool of one thread per camera, or one after the other")
     p.add_argument("--memory-frames", type=int, default=0, metavar="N",
                    help="also run N tracked frames on the smallest size and report the resident-set growth")
     p.add_argument("--seed", type=int, default=1, help="seed of the image noise")
@@ -140,9 +143,9 @@ def machine_jitter(runs: int = 300) -> dict:
             "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(max(ms))}
 
 
-def _rss_mb() -> float:
+def _rss_mb(pid: int | str = "self") -> float:
     try:
-        for line in Path("/proc/self/status").read_text().splitlines():
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith("VmRSS:"):
                 return float(line.split()[1]) / 1024.0
     except OSError:
@@ -153,14 +156,21 @@ def _rss_mb() -> float:
 
 
 def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, frames: int, tracked: int,
-                     workers: int | None, seed: int, say) -> tuple[list[dict], dict, list]:
+                     parallel: str, seed: int, say) -> tuple[list[dict], dict, list]:
     """The three cases at one size; returns the cases, extra figures and the rendered frames."""
     rig = scaled_rig(rig, *size)
     poses = path_poses(frames, rig, probe)
     truth = poses[:, :3, :3] @ probe.tip_probe_mm + poses[:, :3, 3]
     say(f"{size[0]}x{size[1]}: rendering {frames} stereo frames")
     with ProcessPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
-        images = list(pool.map(_render, [(rig, probe, p, seed * 100003 + k) for k, p in enumerate(poses)]))
+        rendered = list(pool.map(_render, [(rig, probe, p, seed * 100003 + k) for k, p in enumerate(poses)]))
+    # Held in shared memory, as a frame source that feeds the tracker's view processes would hold them.
+    held = shared_empty((frames, len(rig)) + rendered[0][0].shape, rendered[0][0].dtype)
+    for k, views in enumerate(rendered):
+        for v, image in enumerate(views):
+            held[k, v] = image
+    del rendered
+    images = [list(held[k]) for k in range(frames)]
     ok, png = cv2.imencode(".png", images[0][0])
     decode = []
     for _ in range(10):
@@ -169,7 +179,7 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
         decode.append(1e3 * (time.perf_counter() - t0))
 
     cases, extra = [], {}
-    with ProbeTracker(rig, probe, workers=workers) as tracker:
+    with ProbeTracker(rig, probe, parallel=parallel) as tracker:
         say(f"{size[0]}x{size[1]}: full search on each frame")
         for imgs in images[:2]:
             tracker.search(imgs)
@@ -225,15 +235,16 @@ def _case(size, method: str, ms: list[float], errors: list[float], frames: int) 
             "tip_rms_mm": _rms(errors), "frames": len(ms), "failed": frames - len(errors)}
 
 
-def memory_run(rig: Rig, probe: ProbeGeometry, images: list, frames: int, *, workers: int | None, say) -> dict:
-    """Resident-set size over ``frames`` tracked frames (cycling ``images``), MB."""
+def memory_run(rig: Rig, probe: ProbeGeometry, images: list, frames: int, *, parallel: str, say) -> dict:
+    """Resident-set size over ``frames`` tracked frames (cycling ``images``), MB: this process's and
+    the tracker's view processes' together."""
     say(f"memory: {frames} tracked frames")
     samples = []
-    with ProbeTracker(rig, probe, workers=workers) as tracker:
+    with ProbeTracker(rig, probe, parallel=parallel) as tracker:
         for n in range(frames):
             tracker.track(images[n % len(images)])
             if n % max(frames // 20, 1) == 0 or n == frames - 1:
-                samples.append((n, _rss_mb()))
+                samples.append((n, _rss_mb() + sum(_rss_mb(pid) for pid in tracker.process_ids)))
     # The first tenth warms caches and pools up; growth is counted from there.
     start = next(mb for n, mb in samples if n >= frames // 10)
     return {"frames": frames, "rss_start_mb": start, "rss_end_mb": samples[-1][1],
@@ -268,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
     cases, per_size, last = [], {}, None
     for size in sizes:
         c, extra, images = bench_resolution(rig, probe, size, frames=args.frames, tracked=args.tracked,
-                                            workers=args.workers, seed=args.seed, say=say)
+                                            parallel=args.parallel, seed=args.seed, say=say)
         cases += c
         per_size[f"{size[0]}x{size[1]}"] = extra
         last = (size, images)
@@ -278,9 +289,9 @@ def run(args: argparse.Namespace) -> int:
     if args.memory_frames:
         smallest = min(sizes, key=lambda s: s[0] * s[1])
         images = last[1] if last[0] == smallest else bench_resolution(
-            rig, probe, smallest, frames=args.frames, tracked=1, workers=args.workers, seed=args.seed, say=say)[2]
+            rig, probe, smallest, frames=args.frames, tracked=1, parallel=args.parallel, seed=args.seed, say=say)[2]
         out["memory"] = memory_run(scaled_rig(rig, *smallest), probe, images, args.memory_frames,
-                                   workers=args.workers, say=say)
+                                   parallel=args.parallel, say=say)
     out["machine"]["load_average_after"] = [round(x, 2) for x in os.getloadavg()]
     if args.json:
         print(json.dumps(_json_safe(out)))

@@ -841,4 +841,10 @@ def track_frame(rig: Rig, images: Sequence[np.ndarray], probe: ProbeGeometry, *,
         per_view = tuple(pool.map(locate, range(len(images))))
     else:
         per_view = tuple(locate(k) for k in range(len(images)))
-    return solve_probe_pose(rig, candidates_from_views(rig, per_view), probe, options=options), per_view
+    return pose_from_views(rig, per_view, probe, options=options), per_view
+
+
+def pose_from_views(rig: Rig, per_view: Sequence[ImageResult], probe: ProbeGeometry, *,
+                    options: PoseOptions = PoseOptions()) -> ProbePose:
+    """The probe's pose from the spheres located in each view (rig order): the end of `track_frame`."""
+    return solve_probe_pose(rig, candidates_from_views(rig, per_view), probe, options=options)

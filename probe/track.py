@@ -15,8 +15,10 @@ end in the same estimator (`probe.pose.pose_from_assignment`, which converges to
 the same optimum from any nearby start). For rigs of two cameras; with more, a
 tracked sphere uses its first two views and the search may pick another pair.
 
-The views run in a thread pool (OpenCV and numpy's larger loops release the GIL)
-and the search's decimation buffers are reused from frame to frame.
+The views run at once, by default each view after the first in a process of its
+own (`probe.views`; threads in one process gain nothing here, see docs/realtime.md),
+on images passed through shared memory (`probe.shared`); the search's decimation
+buffers are reused from frame to frame.
 """
 
 from __future__ import annotations
@@ -28,19 +30,23 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal, Sequence
 
+import cv2
 import numpy as np
 
+from calibration.camera import Camera
 from calibration.probe_file import ProbeGeometry
 from calibration.rig import Rig
 from probe.detect import Blob, Workspace, blob_in_box, box_around
-from probe.locate import Rejected, SphereImage, locate_blobs
-from probe.pose import (Candidate, PoseOptions, ProbePose, _apply, fit_rigid, pose_from_assignment, sphere_pair,
-                        track_frame)
+from probe.locate import ImageResult, Rejected, SphereImage, locate_blobs, locate_in_image
+from probe.pose import (Candidate, PoseOptions, ProbePose, _apply, fit_rigid, pose_from_assignment, pose_from_views,
+                        sphere_pair)
 from probe.render import cone_rims
+from probe.views import ViewProcess, ViewProcessError
 
 log = logging.getLogger(__name__)
 
 Mode = Literal["tracked", "searched"]
+Parallel = Literal["processes", "threads", "none"]
 # Rays around each predicted cone whose images bound the predicted silhouette.
 _RIM_SAMPLES = 32
 
@@ -89,22 +95,39 @@ class ProbeTracker:
         Gates and tolerances of the pose (as for `probe.pose.track_frame`).
     min_radius_px : float
         Smallest sphere image of the full search, px.
-    workers : int, optional
-        Threads for the views (default: one per camera).
+    parallel : {"processes", "threads", "none"}
+        How the views run at once: the first in this process and each other in a process
+        of its own (the default; images in shared memory, `probe.shared.shared_empty`, go
+        to it without a copy, others are copied), in a pool of one thread per camera, or
+        one after the other. The results are the same; only the time differs. With
+        processes, OpenCV runs one thread in each (restored by `close`).
 
-    Use as a context manager, or call `close`, to stop the threads.
+    Use as a context manager, or call `close`, to stop the processes and threads.
     """
 
     def __init__(self, rig: Rig, probe: ProbeGeometry, *, options: PoseOptions = PoseOptions(),
-                 min_radius_px: float = 8.0, workers: int | None = None) -> None:
+                 min_radius_px: float = 8.0, parallel: Parallel = "processes") -> None:
         if len(rig) < 2:
             raise ValueError(f"tracking needs a rig of 2 or more cameras, got {len(rig)}")
+        if parallel not in ("processes", "threads", "none"):
+            raise ValueError(f"parallel must be 'processes', 'threads' or 'none', got {parallel!r}")
         self.rig = rig
         self.probe = probe
         self.options = options
         self.min_radius_px = float(min_radius_px)
-        self._pool = ThreadPoolExecutor(max_workers=workers or len(rig), thread_name_prefix="spherecmm-view")
+        self.parallel = parallel
         self._workspaces = [Workspace() for _ in rig.cameras]
+        self._pool = (ThreadPoolExecutor(max_workers=len(rig), thread_name_prefix="spherecmm-view")
+                      if parallel == "threads" else None)
+        self._processes: list[ViewProcess | None] = [None] * len(rig)
+        self._cv_threads = None
+        if parallel == "processes":
+            # Each view has a core of its own: OpenCV's threads would only compete with the others.
+            self._cv_threads = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+            for k, cam in enumerate(rig.cameras[1:], start=1):
+                self._processes[k] = ViewProcess(view_job, (cam, probe, self.min_radius_px),
+                                                 name=f"spherecmm-view-{cam.name}")
         self.reset()
 
     # ----------------------------------------------------------------- state
@@ -116,7 +139,19 @@ class ProbeTracker:
         self._seen: list[dict[int, SphereImage]] = [{} for _ in self.rig.cameras]
 
     def close(self) -> None:
-        self._pool.shutdown(wait=True)
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+        for proc in self._processes:
+            if proc is not None:
+                proc.close()
+        if self._cv_threads is not None:
+            cv2.setNumThreads(self._cv_threads)
+            self._cv_threads = None
+
+    @property
+    def process_ids(self) -> tuple[int, ...]:
+        """The view processes' ids (none unless ``parallel`` is "processes")."""
+        return tuple(p.pid for p in self._processes if p is not None)
 
     def __enter__(self) -> "ProbeTracker":
         return self
@@ -142,7 +177,8 @@ class ProbeTracker:
         if self._last is None:
             return self._search(images, started, "no pose to track from", (), 0.0, 0.0)
         predicted = self._predict()
-        views = list(self._pool.map(lambda k: self._track_view(k, images[k], predicted), range(len(images))))
+        lasts = [{j: (v.blob.box, v.centre_px, v.blob.polarity) for j, v in seen.items()} for seen in self._seen]
+        views = self._each_view(images, "track", [(predicted, last) for last in lasts])
         locate_ms = 1e3 * (time.perf_counter() - started)
         view_ms = tuple(v.ms for v in views)
         lost = [(j, self.rig.cameras[k].name) for k, v in enumerate(views) for j in sorted(v.missing)
@@ -165,12 +201,54 @@ class ProbeTracker:
         return pose
 
     # ----------------------------------------------------------------- internals
+    def _each_view(self, images: Sequence[np.ndarray], kind: str, args: Sequence[tuple] | None = None) -> list:
+        """``view_job`` on every view at once, as ``parallel`` says; a view process that has stopped
+        is replaced by this process (with a warning), so no frame is lost to it."""
+        args = args or [()] * len(images)
+        local = [k for k in range(len(images)) if self._processes[k] is None]
+        remote = []
+        for k in range(len(images)):
+            proc = self._processes[k]
+            if proc is None:
+                continue
+            try:
+                proc.submit(images[k], kind, *args[k])
+                remote.append(k)
+            except ViewProcessError as exc:
+                self._drop_process(k, exc)
+                local.append(k)
+
+        def here(k: int):
+            cam = self.rig.cameras[k]
+            return view_job(cam, self.probe, self.min_radius_px, images[k], kind, *args[k],
+                            workspace=self._workspaces[k])
+
+        out: list = [None] * len(images)
+        if self._pool is not None:
+            for k, value in zip(local, self._pool.map(here, local)):
+                out[k] = value
+        else:
+            for k in local:
+                out[k] = here(k)
+        for k in remote:
+            try:
+                out[k] = self._processes[k].result()
+            except ViewProcessError as exc:
+                self._drop_process(k, exc)
+                out[k] = here(k)
+        return out
+
+    def _drop_process(self, k: int, exc: Exception) -> None:
+        log.warning("%s; camera %s is now located in the main process", exc, self.rig.cameras[k].name)
+        self._processes[k].close()
+        self._processes[k] = None
+
     def _search(self, images, started: float, reason: str, view_ms, locate_ms: float,
                 pose_ms: float) -> tuple[ProbePose, TrackInfo]:
         log.debug("full search: %s", reason)
         t0 = time.perf_counter()
-        pose, _ = track_frame(self.rig, images, self.probe, options=self.options, min_radius_px=self.min_radius_px,
-                              pool=self._pool, workspaces=self._workspaces)
+        per_view = tuple(self._each_view(images, "search"))
+        pose = pose_from_views(self.rig, per_view, self.probe, options=self.options)
         search_ms = 1e3 * (time.perf_counter() - t0)
         if pose:
             self._accept(pose)
@@ -190,80 +268,6 @@ class ProbeTracker:
             return self._last
         motion = self._last @ np.linalg.inv(self._previous)
         return motion @ self._last
-
-    def _track_view(self, k: int, image: np.ndarray, predicted: np.ndarray) -> _ViewResult:
-        t0 = time.perf_counter()
-        cam = self.rig.cameras[k]
-        radii = 0.5 * self.probe.sphere_diameters_mm
-        centres_cam = cam.to_cam(_apply(predicted, self.probe.sphere_centres_probe_mm))
-        dist = np.linalg.norm(centres_cam, axis=1)
-        ahead = centres_cam[:, 2] > 1.5 * radii
-        # Predicted silhouettes: the images of rays around each predicted tangent cone.
-        axes = centres_cam / dist[:, None]
-        halves = np.arcsin(np.minimum(radii / dist, 1.0))
-        cones = [(axes[j], float(halves[j])) for j in range(len(radii))]
-        rims = np.vstack([cone_rims(axes, halves, _RIM_SAMPLES).reshape(-1, 3), axes])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            px_all = cam.normalised_to_pixels(rims[:, :2] / rims[:, 2:3])
-        rim_px = px_all[:-len(radii)].reshape(len(radii), _RIM_SAMPLES, 2)
-        centre_px = px_all[-len(radii):]
-        last = self._seen[k]
-        polarities = {j: v.blob.polarity for j, v in last.items()}
-        default = max(set(polarities.values()), key=list(polarities.values()).count) if polarities else "bright"
-        groups: dict[tuple, tuple[Blob, list[int]]] = {}
-        missing: set[int] = set()
-        memo: dict = {}
-        for j in range(len(radii)):
-            if not ahead[j] or rims[j * _RIM_SAMPLES:(j + 1) * _RIM_SAMPLES, 2].min() <= 0:
-                continue
-            px = rim_px[j]
-            if not np.all(np.isfinite(px)):
-                continue  # beyond the lens model's fold: not in the image
-            x0, y0 = np.floor(px.min(axis=0)).astype(int)
-            x1, y1 = np.ceil(px.max(axis=0)).astype(int)
-            if x1 < 0 or y1 < 0 or x0 >= cam.width or y0 >= cam.height:
-                continue
-            # A sphere the border cuts is tried too: its blob says so, as it does to the search.
-            start = box_around((int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)), cam.width, cam.height)
-            if j in last and np.all(np.isfinite(centre_px[j])):
-                # Last frame's settled region moved with the sphere is most often this frame's too:
-                # then one pass confirms it (where it starts changes no result, only the passes).
-                c0, r0, c1, r1 = last[j].blob.box
-                du, dv = (int(round(float(d))) for d in centre_px[j] - last[j].centre_px)
-                moved = (max(c0 + du, 0), max(r0 + dv, 0), min(c1 + du, cam.width), min(r1 + dv, cam.height))
-                if moved[2] - moved[0] >= 3 and moved[3] - moved[1] >= 3:
-                    start = moved
-            polarity = polarities.get(j, default)
-            blob = _holding(groups, centre_px[j], polarity)
-            if blob is None:
-                blob = blob_in_box(image, start, polarity, min_radius_px=self.min_radius_px,
-                                   near_px=np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)]), memo=memo)
-            if blob is None or blob.touches_border:
-                missing.add(j)
-                continue
-            groups.setdefault((blob.box, blob.polarity), (blob, []))[1].append(j)
-        found: dict[int, SphereImage] = {}
-        shared = []
-        blobs = list(groups.values())
-        # A blob holding one predicted sphere gets its cone as the fit's start; two spheres
-        # overlapping in the image make one blob, fitted as the search fits it.
-        seeds = [cones[js[0]] if len(js) == 1 else None for _, js in blobs]
-        located = locate_blobs(cam, image, [b for b, _ in blobs], min_radius_px=self.min_radius_px, seeds=seeds)
-        for (blob, js), out in zip(blobs, located):
-            if isinstance(out, Rejected):
-                missing.update(js)
-                continue
-            for sphere in out:
-                # Nearest predicted centre (by ray angle) among this blob's spheres still free.
-                free = [j for j in js if j not in found]
-                if not free:
-                    break
-                j = min(free, key=lambda j: -float(sphere.fit.axis_cam @ cones[j][0]))
-                found[j] = sphere
-            missing.update(j for j in js if j not in found)
-            if len(js) > 1:
-                shared.append(tuple(js))
-        return _ViewResult(found, frozenset(missing), tuple(shared), 1e3 * (time.perf_counter() - t0))
 
     def _pose(self, views: Sequence[_ViewResult]) -> tuple[ProbePose | None, str]:
         """The pose from the tracked spheres, gated as the search's assignment would gate them.
@@ -316,6 +320,102 @@ class ProbeTracker:
         if off.max() > self.options.distance_tol_mm or dia_off.max() > self.options.diameter_tol_mm:
             return None, "tracked spheres do not fit the probe's layout", np.inf
         return candidates, model_index, float(np.sqrt(np.mean(off**2)))
+
+
+# The search's decimation buffers of a view process (one camera each).
+_PROCESS_WORKSPACE = Workspace()
+
+
+def view_job(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image: np.ndarray, kind: str, *args,
+             workspace: Workspace | None = None) -> "_ViewResult | ImageResult":
+    """One view's part of a frame, where ever it runs: "track" (`track_view`, with the predicted
+    pose and the last frame's spheres) or "search" (`probe.locate.locate_in_image`)."""
+    if kind == "track":
+        return track_view(camera, probe, min_radius_px, image, *args)
+    if kind == "search":
+        return locate_in_image(camera, image, method="best", min_radius_px=min_radius_px,
+                               workspace=_PROCESS_WORKSPACE if workspace is None else workspace)
+    raise ValueError(f"unknown view job {kind!r}")
+
+
+def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image: np.ndarray,
+               predicted: np.ndarray, last: dict[int, tuple]) -> _ViewResult:
+    """The probe's spheres in one view, looked for where the predicted pose puts them.
+
+    ``predicted`` is ``world_from_probe`` expected in this frame; ``last`` maps the probe
+    sphere index of each sphere used in the last frame to its blob's region ``(c0, r0, c1,
+    r1)``, its centre image (2,) px and its polarity.
+    """
+    t0 = time.perf_counter()
+    radii = 0.5 * probe.sphere_diameters_mm
+    centres_cam = camera.to_cam(_apply(predicted, probe.sphere_centres_probe_mm))
+    dist = np.linalg.norm(centres_cam, axis=1)
+    ahead = centres_cam[:, 2] > 1.5 * radii
+    # Predicted silhouettes: the images of rays around each predicted tangent cone.
+    axes = centres_cam / dist[:, None]
+    halves = np.arcsin(np.minimum(radii / dist, 1.0))
+    cones = [(axes[j], float(halves[j])) for j in range(len(radii))]
+    rims = np.vstack([cone_rims(axes, halves, _RIM_SAMPLES).reshape(-1, 3), axes])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        px_all = camera.normalised_to_pixels(rims[:, :2] / rims[:, 2:3])
+    rim_px = px_all[:-len(radii)].reshape(len(radii), _RIM_SAMPLES, 2)
+    centre_px = px_all[-len(radii):]
+    polarities = {j: polarity for j, (_, _, polarity) in last.items()}
+    default = max(set(polarities.values()), key=list(polarities.values()).count) if polarities else "bright"
+    groups: dict[tuple, tuple[Blob, list[int]]] = {}
+    missing: set[int] = set()
+    memo: dict = {}
+    for j in range(len(radii)):
+        if not ahead[j] or rims[j * _RIM_SAMPLES:(j + 1) * _RIM_SAMPLES, 2].min() <= 0:
+            continue
+        px = rim_px[j]
+        if not np.all(np.isfinite(px)):
+            continue  # beyond the lens model's fold: not in the image
+        x0, y0 = np.floor(px.min(axis=0)).astype(int)
+        x1, y1 = np.ceil(px.max(axis=0)).astype(int)
+        if x1 < 0 or y1 < 0 or x0 >= camera.width or y0 >= camera.height:
+            continue
+        # A sphere the border cuts is tried too: its blob says so, as it does to the search.
+        start = box_around((int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)), camera.width, camera.height)
+        if j in last and np.all(np.isfinite(centre_px[j])):
+            # Last frame's settled region moved with the sphere is most often this frame's too:
+            # then one pass confirms it (where it starts changes no result, only the passes).
+            (c0, r0, c1, r1), last_centre_px, _ = last[j]
+            du, dv = (int(round(float(d))) for d in centre_px[j] - last_centre_px)
+            moved = (max(c0 + du, 0), max(r0 + dv, 0), min(c1 + du, camera.width), min(r1 + dv, camera.height))
+            if moved[2] - moved[0] >= 3 and moved[3] - moved[1] >= 3:
+                start = moved
+        polarity = polarities.get(j, default)
+        blob = _holding(groups, centre_px[j], polarity)
+        if blob is None:
+            blob = blob_in_box(image, start, polarity, min_radius_px=min_radius_px,
+                               near_px=np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)]), memo=memo)
+        if blob is None or blob.touches_border:
+            missing.add(j)
+            continue
+        groups.setdefault((blob.box, blob.polarity), (blob, []))[1].append(j)
+    found: dict[int, SphereImage] = {}
+    shared = []
+    blobs = list(groups.values())
+    # A blob holding one predicted sphere gets its cone as the fit's start; two spheres
+    # overlapping in the image make one blob, fitted as the search fits it.
+    seeds = [cones[js[0]] if len(js) == 1 else None for _, js in blobs]
+    located = locate_blobs(camera, image, [b for b, _ in blobs], min_radius_px=min_radius_px, seeds=seeds)
+    for (blob, js), out in zip(blobs, located):
+        if isinstance(out, Rejected):
+            missing.update(js)
+            continue
+        for sphere in out:
+            # Nearest predicted centre (by ray angle) among this blob's spheres still free.
+            free = [j for j in js if j not in found]
+            if not free:
+                break
+            j = min(free, key=lambda j: -float(sphere.fit.axis_cam @ cones[j][0]))
+            found[j] = sphere
+        missing.update(j for j in js if j not in found)
+        if len(js) > 1:
+            shared.append(tuple(js))
+    return _ViewResult(found, frozenset(missing), tuple(shared), 1e3 * (time.perf_counter() - t0))
 
 
 def _holding(groups: dict, point_px: np.ndarray, polarity: str) -> Blob | None:

@@ -187,16 +187,21 @@ def test_wrong_inputs_are_value_errors(lap):
 
 
 # ---------------------------------------------------------------------------- memory
-def _rss_bytes() -> int | None:
+def _rss_bytes(pids=()) -> int | None:
+    """Resident set of this process and of ``pids`` (the tracker's view processes)."""
     try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+        total = 0
+        for pid in ("self", *pids):
+            with open(f"/proc/{pid}/statm") as f:
+                total += int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+        return total
     except (OSError, ValueError):
         return None
 
 
 def test_memory_does_not_grow_over_tracked_frames(lap):
-    """300 frames round the lap in three blocks: the resident set stays flat; then two short blocks
+    """300 frames round the lap in three blocks: the resident set (with the view process's) stays flat;
+    then two short blocks
     under tracemalloc: what Python holds at the end of each and the peak within it stay flat (the
     10 000-frame figure is `spherecmm bench --memory-frames`)."""
     frames = lap[1]
@@ -208,7 +213,7 @@ def test_memory_does_not_grow_over_tracked_frames(lap):
             for n in range(100):
                 _, info = tracker.track(frames[(block * 100 + n) % LAP])
                 modes.append(info.mode)
-            rss.append(_rss_bytes())
+            rss.append(_rss_bytes(tracker.process_ids))
         tracemalloc.start()
         try:
             current, peaks = [], []

@@ -1,0 +1,159 @@
+"""Views located in processes of their own, so that each runs on its own core.
+
+A view's work is about a hundred short calls (OpenCV filters and compiled
+kernels of 10-100 us, with Python between them); threads in one process take the
+interpreter's lock in turns between those calls and give no speed-up, separate
+processes do. The images stay where they are: a `ViewProcess` is sent a
+reference into shared memory (`probe.shared`) and returns the view's result.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import logging
+import multiprocessing
+import pickle
+import threading
+import weakref
+from typing import Any, Callable
+
+from probe.shared import Attached, Staging
+
+log = logging.getLogger(__name__)
+
+# Seconds a view process may take to start (interpreter, numpy, OpenCV, cached kernels).
+START_TIMEOUT_S = 120.0
+
+
+class ViewProcessError(RuntimeError):
+    """A view process stopped or could not start."""
+
+
+class ViewProcess:
+    """One worker process that runs ``job(*context, image, *args)`` on images it is sent.
+
+    ``job`` must be a module-level function (it is sent by name); ``context`` is sent
+    once, at start. `submit` sends one image and the call's arguments and returns at
+    once; `result` waits for the answer (the job's exception is raised here).
+    """
+
+    def __init__(self, job: Callable, context: tuple, *, name: str = "spherecmm-view") -> None:
+        ctx = multiprocessing.get_context("spawn")
+        requests, self._requests = ctx.Pipe(duplex=False)
+        self._results, results = ctx.Pipe(duplex=False)
+        # A view's result (a few hundred kB) then fits in the pipe: the worker need not wait for
+        # this process to read it.
+        for conn in (requests, results):
+            _widen(conn)
+        self._process = ctx.Process(target=_serve, args=(requests, results, job, context), name=name, daemon=True)
+        self._process.start()
+        requests.close()
+        results.close()
+        self._staging = Staging()
+        self._ready = False
+        self._busy = False
+        self._lock = threading.Lock()
+        self._finalizer = weakref.finalize(self, _stop, self._requests, self._results, self._process)
+
+    @property
+    def pid(self) -> int:
+        return self._process.pid
+
+    @property
+    def alive(self) -> bool:
+        return self._process.is_alive()
+
+    def submit(self, image, *args: Any) -> None:
+        with self._lock:
+            if self._busy:
+                raise RuntimeError("a view process takes one call at a time")
+            self._wait_ready()
+            try:
+                self._requests.send((self._staging.ref(image), args))
+            except (OSError, EOFError) as exc:
+                raise ViewProcessError(f"view process {self._process.name} stopped: {exc}") from None
+            self._busy = True
+
+    def result(self) -> Any:
+        with self._lock:
+            if not self._busy:
+                raise RuntimeError("no call was submitted")
+            self._busy = False
+            status, value = self._receive()
+        if status == "error":
+            raise value
+        return value
+
+    def close(self) -> None:
+        self._finalizer()
+
+    def _wait_ready(self) -> None:
+        if self._ready:
+            return
+        if not self._results.poll(START_TIMEOUT_S):
+            raise ViewProcessError(f"view process {self._process.name} did not start in {START_TIMEOUT_S:.0f} s")
+        status, value = self._receive()
+        if status != "ready":
+            raise ViewProcessError(f"view process {self._process.name} could not start: {value}")
+        self._ready = True
+
+    def _receive(self) -> tuple[str, Any]:
+        try:
+            return self._results.recv()
+        except (OSError, EOFError):
+            raise ViewProcessError(f"view process {self._process.name} stopped "
+                                   f"(exit code {self._process.exitcode})") from None
+
+
+# Bytes a pipe may hold; Linux lets any process raise its pipes to /proc/sys/fs/pipe-max-size (1 MiB).
+PIPE_BYTES = 1 << 20
+
+
+def _widen(conn) -> None:
+    try:
+        fcntl.fcntl(conn.fileno(), fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+    except (OSError, AttributeError):
+        log.debug("pipe size left at the system's default")
+
+
+def _stop(requests, results, process) -> None:
+    try:
+        requests.send(None)
+    except (OSError, EOFError, ValueError):
+        pass
+    process.join(timeout=5.0)
+    if process.is_alive():
+        process.terminate()
+        process.join(timeout=5.0)
+    requests.close()
+    results.close()
+
+
+def _serve(requests, results, job: Callable, context: tuple) -> None:
+    """The worker's loop: map each image, run the job, send back ("ok", result) or ("error", exc)."""
+    import cv2
+
+    # One core per view: OpenCV's own threads would only compete with the other views.
+    cv2.setNumThreads(1)
+    attached = Attached()
+    try:
+        results.send(("ready", None))
+        while True:
+            try:
+                message = requests.recv()
+            except (EOFError, OSError):
+                return
+            if message is None:
+                return
+            ref, args = message
+            try:
+                out = ("ok", job(*context, attached.array(ref), *args))
+            except Exception as exc:  # the caller gets the job's own exception
+                out = ("error", exc)
+            try:
+                results.send(out)
+            except (TypeError, AttributeError, pickle.PicklingError) as exc:
+                results.send(("error", RuntimeError(f"view process result could not be sent: {exc}")))
+            del out
+    finally:
+        attached.close()

@@ -1,0 +1,166 @@
+"""Views in processes of their own: images reach them through shared memory, their results are the
+ones this process would compute, and a view process that dies costs no frame.
+
+Real processes (spawned as the tracker spawns them) and real POSIX shared memory throughout.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import os
+import signal
+from multiprocessing import shared_memory
+
+import numpy as np
+import pytest
+
+from calibration.probe_file import load_probe
+from conftest import REPO, make_rig
+from measure.simulate import path_poses, probe_spheres
+from probe.pose import track_frame
+from probe.render import RenderSettings, render_rig
+from probe.shared import Attached, Staging, reference, shared_empty
+from probe.track import ProbeTracker
+from probe.views import ViewProcess, ViewProcessError
+
+PROBE = load_probe(REPO / "configs" / "probe.toml")
+RIG = make_rig()
+
+
+def checksum(scale: float, image: np.ndarray, offset: float) -> float:
+    """A view job: depends on every pixel and on where it lies."""
+    weights = np.arange(image.size, dtype=np.float64).reshape(image.shape) % 7
+    return float(scale * (image.astype(np.float64) * weights).sum() + offset)
+
+
+def fails(image: np.ndarray, message: str) -> None:
+    raise KeyError(message)
+
+
+def _lap(n=20, used=10):
+    poses = path_poses(n, RIG, PROBE, distance_mm=380.0)[:used]
+    return [[r.image for r in render_rig(RIG, probe_spheres(PROBE, p), settings=RenderSettings(noise_dn=1.5),
+                                         rng=np.random.default_rng(k))] for k, p in enumerate(poses)]
+
+
+@pytest.fixture(scope="module")
+def lap():
+    return _lap()
+
+
+# ----------------------------------------------------------------------------- shared memory
+def test_an_array_in_shared_memory_has_a_reference_and_a_plain_one_has_none():
+    held = shared_empty((3, 40, 60), np.uint16)
+    held[:] = np.arange(held.size, dtype=np.uint16).reshape(held.shape)
+    ref = reference(held[1])
+    assert ref is not None and ref.offset == 40 * 60 * 2 and ref.shape == (40, 60)
+    assert reference(np.zeros((40, 60), np.uint16)) is None
+    # Another mapping of the block (as a view process makes it) sees the same pixels, also of a strided view.
+    attached = Attached()
+    try:
+        for view in (held[2], held[0, 5:30, 10:50], held[1, ::2, ::3]):
+            again = attached.array(reference(view))
+            assert np.array_equal(again, view)
+            del again
+    finally:
+        attached.close()
+
+
+def test_a_shared_block_is_unlinked_with_its_array():
+    held = shared_empty((10, 10), np.uint8)
+    name = reference(held).block
+    shared_memory.SharedMemory(name=name).close()  # exists
+    del held
+    gc.collect()
+    with pytest.raises(FileNotFoundError):
+        shared_memory.SharedMemory(name=name)
+
+
+def test_staging_copies_only_what_is_not_shared():
+    staging = Staging()
+    held = shared_empty((20, 30), np.uint8)
+    assert staging.ref(held) == reference(held)
+    plain = np.random.default_rng(0).integers(0, 255, (20, 30), dtype=np.uint8)
+    ref = staging.ref(plain)
+    assert ref is not None and ref.block != reference(held).block
+    attached = Attached()
+    try:
+        assert np.array_equal(attached.array(ref), plain)
+    finally:
+        attached.close()
+
+
+# ----------------------------------------------------------------------------- view processes
+def test_a_view_process_computes_what_this_process_computes():
+    image = np.random.default_rng(1).integers(0, 4096, (50, 70), dtype=np.uint16)
+    held = shared_empty(image.shape, image.dtype)
+    held[:] = image
+    proc = ViewProcess(checksum, (0.5,))
+    try:
+        for sent in (held, image, held[5:45, 3:60]):  # in shared memory, copied, a strided view
+            proc.submit(sent, 3.0)
+            assert proc.result() == checksum(0.5, np.asarray(sent), 3.0)
+    finally:
+        proc.close()
+    assert not proc.alive
+
+
+def test_a_job_error_reaches_the_caller_and_the_process_goes_on():
+    proc = ViewProcess(fails, ())
+    try:
+        proc.submit(np.zeros((4, 4), np.uint8), "no such sphere")
+        with pytest.raises(KeyError, match="no such sphere"):
+            proc.result()
+        assert proc.alive
+    finally:
+        proc.close()
+
+
+def test_a_killed_view_process_is_an_error_not_a_hang():
+    proc = ViewProcess(checksum, (1.0,))
+    try:
+        proc.submit(np.ones((8, 8), np.uint8), 0.0)
+        proc.result()
+        os.kill(proc.pid, signal.SIGKILL)
+        with pytest.raises(ViewProcessError, match="stopped"):
+            proc.submit(np.ones((8, 8), np.uint8), 0.0)
+            proc.result()
+    finally:
+        proc.close()
+
+
+# ----------------------------------------------------------------------------- the tracker
+def test_every_way_of_running_the_views_gives_the_same_poses(lap):
+    runs = {}
+    for parallel in ("processes", "threads", "none"):
+        with ProbeTracker(RIG, PROBE, parallel=parallel) as tracker:
+            runs[parallel] = [tracker.track(images) for images in lap]
+    for parallel in ("threads", "none"):
+        for (a, ia), (b, ib) in zip(runs["processes"], runs[parallel]):
+            assert ia.mode == ib.mode
+            assert np.array_equal(a.world_from_probe, b.world_from_probe)
+            assert np.array_equal(a.tip_world_mm, b.tip_world_mm)
+    assert sum(i.mode == "tracked" for _, i in runs["processes"]) >= len(lap) - 2
+
+
+def test_the_tracker_goes_on_when_a_view_process_dies(lap, caplog):
+    with ProbeTracker(RIG, PROBE) as tracker:
+        for images in lap[:3]:
+            tracker.track(images)
+        (pid,) = tracker.process_ids
+        os.kill(pid, signal.SIGKILL)
+        with caplog.at_level(logging.WARNING, logger="probe.track"):
+            pose, info = tracker.track(lap[3])
+        assert info.mode == "tracked"
+        assert any("stopped" in r.message and "main process" in r.message for r in caplog.records)
+        assert tracker.process_ids == ()
+        search = track_frame(RIG, lap[3], PROBE)[0]
+        assert np.linalg.norm(pose.tip_world_mm - search.tip_world_mm) < 1e-6
+        pose, info = tracker.track(lap[4])
+        assert info.mode == "tracked" and pose
+
+
+def test_a_wrong_parallel_mode_is_a_value_error():
+    with pytest.raises(ValueError, match="parallel"):
+        ProbeTracker(RIG, PROBE, parallel="gpu")
