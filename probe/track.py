@@ -362,34 +362,38 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
     centre_px = px_all[-len(radii):]
     polarities = {j: polarity for j, (_, _, polarity) in last.items()}
     default = max(set(polarities.values()), key=list(polarities.values()).count) if polarities else "bright"
-    groups: dict[tuple, tuple[Blob, list[int]]] = {}
-    missing: set[int] = set()
-    memo: dict = {}
-    for j in range(len(radii)):
-        if not ahead[j] or rims[j * _RIM_SAMPLES:(j + 1) * _RIM_SAMPLES, 2].min() <= 0:
-            continue
-        px = rim_px[j]
-        if not np.all(np.isfinite(px)):
-            continue  # beyond the lens model's fold: not in the image
-        x0, y0 = np.floor(px.min(axis=0)).astype(int)
-        x1, y1 = np.ceil(px.max(axis=0)).astype(int)
-        if x1 < 0 or y1 < 0 or x0 >= camera.width or y0 >= camera.height:
+    n = len(radii)
+    finite = np.isfinite(rim_px).all(axis=(1, 2))
+    # Beyond the lens model's fold (not finite), behind the camera: not in the image.
+    usable = (ahead & finite & (rims[:-n, 2].reshape(n, _RIM_SAMPLES).min(axis=1) > 0)).tolist()
+    safe = np.where(finite[:, None, None], rim_px, 0.0)
+    lows, highs = np.floor(safe.min(axis=1)).astype(int).tolist(), np.ceil(safe.max(axis=1)).astype(int).tolist()
+    centres = centre_px.tolist()
+    centre_ok = np.isfinite(centre_px).all(axis=1).tolist()
+    starts: dict[int, tuple] = {}
+    for j in range(n):
+        (x0, y0), (x1, y1) = lows[j], highs[j]
+        if not usable[j] or x1 < 0 or y1 < 0 or x0 >= camera.width or y0 >= camera.height:
             continue
         # A sphere the border cuts is tried too: its blob says so, as it does to the search.
-        start = box_around((int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)), camera.width, camera.height)
-        if j in last and np.all(np.isfinite(centre_px[j])):
+        start = box_around((x0, y0, x1 - x0 + 1, y1 - y0 + 1), camera.width, camera.height)
+        if j in last and centre_ok[j]:
             # Last frame's settled region moved with the sphere is most often this frame's too:
             # then one pass confirms it (where it starts changes no result, only the passes).
             (c0, r0, c1, r1), last_centre_px, _ = last[j]
-            du, dv = (int(round(float(d))) for d in centre_px[j] - last_centre_px)
+            du, dv = (int(round(c - float(p))) for c, p in zip(centres[j], last_centre_px))
             moved = (max(c0 + du, 0), max(r0 + dv, 0), min(c1 + du, camera.width), min(r1 + dv, camera.height))
             if moved[2] - moved[0] >= 3 and moved[3] - moved[1] >= 3:
                 start = moved
+        starts[j] = start, np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)])
+    groups: dict[tuple, tuple[Blob, list[int]]] = {}
+    missing: set[int] = set()
+    memo: dict = {}
+    for j, (start, near_px) in starts.items():
         polarity = polarities.get(j, default)
         blob = _holding(groups, centre_px[j], polarity)
         if blob is None:
-            blob = blob_in_box(image, start, polarity, min_radius_px=min_radius_px,
-                               near_px=np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)]), memo=memo)
+            blob = blob_in_box(image, start, polarity, min_radius_px=min_radius_px, near_px=near_px, memo=memo)
         if blob is None or blob.touches_border:
             missing.add(j)
             continue
