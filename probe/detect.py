@@ -253,8 +253,15 @@ def _levels_kernel(roi, bins, bright, q):
         border[n] = roi[r, 0]
         border[n + 1] = roi[r, w - 1]
         n += 2
-    border.sort()
-    outside = 0.5 * (float(border[(n - 1) // 2]) + float(border[n // 2]))
+    if bins <= 256:
+        # 8-bit: the two middle values from counts, a quarter of the time of sorting the border.
+        counts = np.zeros(bins, dtype=np.int64)
+        for i in range(n):
+            counts[border[i]] += 1
+        outside = 0.5 * (float(_value_at_rank(counts, (n - 1) // 2)) + float(_value_at_rank(counts, n // 2)))
+    else:
+        border.sort()
+        outside = 0.5 * (float(border[(n - 1) // 2]) + float(border[n // 2]))
     # Every pixel into the histogram: a test per pixel against a level in the noise costs more.
     hist = np.zeros(bins, dtype=np.int64)
     for r in range(h):
@@ -282,6 +289,17 @@ def _levels_kernel(roi, bins, bright, q):
             hi = v
             break
     return True, outside, lo + float(pos - k_lo) * (hi - lo)
+
+
+@numba.njit(cache=True, nogil=True)
+def _value_at_rank(counts, rank):
+    """The value at ``rank`` (0-based) of the sorted values that ``counts`` counts."""
+    seen = 0
+    for v in range(counts.shape[0]):
+        seen += counts[v]
+        if seen > rank:
+            return v
+    return counts.shape[0] - 1
 
 
 @numba.njit(cache=True, nogil=True)
