@@ -34,6 +34,13 @@ def checksum(scale: float, image: np.ndarray, offset: float) -> float:
     return float(scale * (image.astype(np.float64) * weights).sum() + offset)
 
 
+def arrays_of(image: np.ndarray) -> dict:
+    """A view job whose answer is a tree of arrays of every kind a result holds."""
+    f = image.astype(np.float64)
+    return {"float": f, "rows": f[::2], "transposed": f.T, "mask": image > 3, "empty": np.zeros((0, 2)),
+            "ints": np.arange(5, dtype=np.int64), "scalar": np.float64(2.5), "nested": [(f[0], "text", None)]}
+
+
 def fails(image: np.ndarray, message: str) -> None:
     raise KeyError(message)
 
@@ -104,6 +111,25 @@ def test_a_view_process_computes_what_this_process_computes():
     finally:
         proc.close()
     assert not proc.alive
+
+
+def test_a_result_of_many_arrays_arrives_whole_and_writable():
+    image = np.random.default_rng(2).integers(0, 9, (30, 41), dtype=np.uint8)
+    proc = ViewProcess(arrays_of, ())
+    try:
+        proc.submit(image)
+        got = proc.result()
+    finally:
+        proc.close()
+    want = arrays_of(image)
+    assert got.keys() == want.keys()
+    for key in ("float", "rows", "transposed", "mask", "empty", "ints"):
+        assert got[key].dtype == want[key].dtype and np.array_equal(got[key], want[key]), key
+        assert got[key].flags.writeable
+        assert got[key].ctypes.data % got[key].itemsize == 0  # aligned for its type
+    assert got["scalar"] == 2.5 and type(got["scalar"]) is np.float64
+    assert np.array_equal(got["nested"][0][0], image[0]) and got["nested"][0][1:] == ("text", None)
+    got["float"][0, 0] = -1.0  # its own memory
 
 
 def test_a_job_error_reaches_the_caller_and_the_process_goes_on():
