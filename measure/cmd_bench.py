@@ -42,6 +42,7 @@ from measure.simulate import path_poses, render_probe
 from probe.render import RenderSettings
 from probe.shared import shared_empty
 from probe.track import ProbeTracker
+from probe.views import ViewProcessError
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 RESOLUTIONS = "4872x3248,2448x2048"
@@ -63,9 +64,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"stereo image sizes (default {RESOLUTIONS})")
     p.add_argument("--rig", help="rig file whose cameras are scaled to each size (default: configs/rig.toml)")
     p.add_argument("--probe", help="probe file (default: configs/probe.toml)")
-    p.add_argument("--parallel", choices=("processes", "threads", "none"), default="processes",
-                   help="how the tracker runs the views at once: each other view in a process of its own "
-                        "(default), a pool of one thread per camera, or one after the other")
+    p.add_argument("--parallel", choices=("none", "processes", "threads"), default="none",
+                   help="how the tracker runs the views: one after the other (default), each view after the "
+                        "first in a process of its own, or a pool of one thread per camera")
     p.add_argument("--memory-frames", type=int, default=0, metavar="N",
                    help="also run N tracked frames on the smallest size and report the resident-set growth")
     p.add_argument("--seed", type=int, default=1, help="seed of the image noise")
@@ -164,13 +165,17 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
     say(f"{size[0]}x{size[1]}: rendering {frames} stereo frames")
     with ProcessPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
         rendered = list(pool.map(_render, [(rig, probe, p, seed * 100003 + k) for k, p in enumerate(poses)]))
-    # Held in shared memory, as a frame source that feeds the tracker's view processes would hold them.
-    held = shared_empty((frames, len(rig)) + rendered[0][0].shape, rendered[0][0].dtype)
-    for k, views in enumerate(rendered):
-        for v, image in enumerate(views):
-            held[k, v] = image
-    del rendered
-    images = [list(held[k]) for k in range(frames)]
+    if parallel == "processes":
+        # Held in shared memory, as a frame source feeding view processes would hold them.
+        try:
+            held = shared_empty((frames, len(rig)) + rendered[0][0].shape, rendered[0][0].dtype)
+        except OSError as exc:
+            raise UserError(f"--parallel processes: no shared memory for the frames: {exc}") from None
+        for k, views in enumerate(rendered):
+            for v, image in enumerate(views):
+                held[k, v] = image
+        rendered = [list(held[k]) for k in range(frames)]
+    images = rendered
     ok, png = cv2.imencode(".png", images[0][0])
     decode = []
     for _ in range(10):
@@ -179,7 +184,7 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
         decode.append(1e3 * (time.perf_counter() - t0))
 
     cases, extra = [], {}
-    with ProbeTracker(rig, probe, parallel=parallel) as tracker:
+    with _tracker(rig, probe, parallel) as tracker:
         say(f"{size[0]}x{size[1]}: full search on each frame")
         for imgs in images[:2]:
             tracker.search(imgs)
@@ -229,6 +234,13 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
     return cases, extra, images
 
 
+def _tracker(rig: Rig, probe: ProbeGeometry, parallel: str) -> ProbeTracker:
+    try:
+        return ProbeTracker(rig, probe, parallel=parallel)
+    except ViewProcessError as exc:
+        raise UserError(f"--parallel {parallel}: {exc}") from None
+
+
 def _case(size, method: str, ms: list[float], errors: list[float], frames: int) -> dict:
     median, p99 = _stats(ms)
     return {"resolution": list(size), "method": method, "median_ms": median, "p99_ms": p99,
@@ -240,7 +252,7 @@ def memory_run(rig: Rig, probe: ProbeGeometry, images: list, frames: int, *, par
     the tracker's view processes' together."""
     say(f"memory: {frames} tracked frames")
     samples = []
-    with ProbeTracker(rig, probe, parallel=parallel) as tracker:
+    with _tracker(rig, probe, parallel) as tracker:
         for n in range(frames):
             tracker.track(images[n % len(images)])
             if n % max(frames // 20, 1) == 0 or n == frames - 1:

@@ -15,10 +15,10 @@ end in the same estimator (`probe.pose.pose_from_assignment`, which converges to
 the same optimum from any nearby start). For rigs of two cameras; with more, a
 tracked sphere uses its first two views and the search may pick another pair.
 
-The views run at once, by default each view after the first in a process of its
-own (`probe.views`; threads in one process gain nothing here, see docs/realtime.md),
-on images passed through shared memory (`probe.shared`); the search's decimation
-buffers are reused from frame to frame.
+The views run one after the other, or at once in processes (`probe.views`, on
+images passed through shared memory, `probe.shared`) or threads; on the 2-core
+machine measured (docs/realtime.md) one after the other was the fastest. The
+search's decimation buffers are reused from frame to frame.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ class TrackInfo:
 
     ``mode`` is "tracked" (predicted regions only) or "searched" (a full search);
     ``reason`` says why a search ran (empty when tracked). Times are wall-clock
-    milliseconds: ``view_ms`` locating the spheres in each view (in parallel),
+    milliseconds: ``view_ms`` locating the spheres in each view,
     ``locate_ms`` all views, ``pose_ms`` the pose from the located spheres,
     ``search_ms`` the full search (0 when none ran) and ``total_ms`` the frame.
     """
@@ -95,18 +95,22 @@ class ProbeTracker:
         Gates and tolerances of the pose (as for `probe.pose.track_frame`).
     min_radius_px : float
         Smallest sphere image of the full search, px.
-    parallel : {"processes", "threads", "none"}
-        How the views run at once: the first in this process and each other in a process
-        of its own (the default; images in shared memory, `probe.shared.shared_empty`, go
-        to it without a copy, others are copied), in a pool of one thread per camera, or
-        one after the other. The results are the same; only the time differs. With
-        processes, OpenCV runs one thread in each (restored by `close`).
+    parallel : {"none", "processes", "threads"}
+        How the views run: one after the other (the default); the first in this process and
+        each other in a process of its own (`probe.views`; an image in shared memory,
+        `probe.shared.shared_empty`, goes to it without a copy, any other is copied, and
+        OpenCV runs one thread in each process until `close`); or in a pool of one thread per
+        camera. The results are the same, bit for bit; only the time differs. On the 2-core
+        virtual machine of docs/realtime.md one after the other was the fastest (7.1-7.6 ms
+        median a tracked frame, against 8.0-9.1 ms in processes and 9.9 ms in threads): two
+        views at once each ran about 1.3x slower there, and a view's result took about 1.4 ms
+        to pass between processes. `spherecmm bench --parallel` measures a machine.
 
     Use as a context manager, or call `close`, to stop the processes and threads.
     """
 
     def __init__(self, rig: Rig, probe: ProbeGeometry, *, options: PoseOptions = PoseOptions(),
-                 min_radius_px: float = 8.0, parallel: Parallel = "processes") -> None:
+                 min_radius_px: float = 8.0, parallel: Parallel = "none") -> None:
         if len(rig) < 2:
             raise ValueError(f"tracking needs a rig of 2 or more cameras, got {len(rig)}")
         if parallel not in ("processes", "threads", "none"):
@@ -125,9 +129,13 @@ class ProbeTracker:
             # Each view has a core of its own: OpenCV's threads would only compete with the others.
             self._cv_threads = cv2.getNumThreads()
             cv2.setNumThreads(1)
-            for k, cam in enumerate(rig.cameras[1:], start=1):
-                self._processes[k] = ViewProcess(view_job, (cam, probe, self.min_radius_px),
-                                                 name=f"spherecmm-view-{cam.name}")
+            try:
+                for k, cam in enumerate(rig.cameras[1:], start=1):
+                    self._processes[k] = ViewProcess(view_job, (cam, probe, self.min_radius_px),
+                                                     name=f"spherecmm-view-{cam.name}")
+            except OSError as exc:
+                self.close()
+                raise ViewProcessError(f"could not start a view process: {exc}") from None
         self.reset()
 
     # ----------------------------------------------------------------- state

@@ -69,7 +69,11 @@ class ViewProcess:
                 raise RuntimeError("a view process takes one call at a time")
             self._wait_ready()
             try:
-                self._requests.send((self._staging.ref(image), args))
+                ref = self._staging.ref(image)
+            except OSError as exc:
+                raise ViewProcessError(f"no shared memory for view process {self._process.name}: {exc}") from None
+            try:
+                self._requests.send((ref, args))
             except (OSError, EOFError) as exc:
                 raise ViewProcessError(f"view process {self._process.name} stopped: {exc}") from None
             self._busy = True

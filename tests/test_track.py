@@ -199,13 +199,14 @@ def _rss_bytes(pids=()) -> int | None:
         return None
 
 
-def test_memory_does_not_grow_over_tracked_frames(lap):
+@pytest.mark.parametrize("parallel", ["none", "processes"])
+def test_memory_does_not_grow_over_tracked_frames(lap, parallel):
     """300 frames round the lap in three blocks: the resident set (with the view process's) stays flat;
     then two short blocks
     under tracemalloc: what Python holds at the end of each and the peak within it stay flat (the
     10 000-frame figure is `spherecmm bench --memory-frames`)."""
     frames = lap[1]
-    with ProbeTracker(RIG, PROBE) as tracker:
+    with ProbeTracker(RIG, PROBE, parallel=parallel) as tracker:
         for k in range(LAP):
             tracker.track(frames[k])
         rss, modes = [], []

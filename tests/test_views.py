@@ -171,7 +171,7 @@ def test_every_way_of_running_the_views_gives_the_same_poses(lap):
 
 
 def test_the_tracker_goes_on_when_a_view_process_dies(lap, caplog):
-    with ProbeTracker(RIG, PROBE) as tracker:
+    with ProbeTracker(RIG, PROBE, parallel="processes") as tracker:
         for images in lap[:3]:
             tracker.track(images)
         (pid,) = tracker.process_ids
