@@ -13,6 +13,10 @@ frames:
 - ``baseline``: `measure.baseline.baseline_frame` (full-frame Canny,
   contours, fitEllipse centres, cv2.triangulatePoints, Kabsch).
 
+The three are interleaved (one frame of the search and one of the baseline
+after every few tracked frames), so that a change of the machine's speed during
+the run falls on all three alike.
+
 Each gets the median and 99th percentile of its wall-clock time per stereo
 frame and the RMS tip error against ground truth, sqrt(sum |e|^2 / n) over the
 frames with a tip. The tracked tips are also compared with the search's on the
@@ -183,27 +187,38 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
         cv2.imdecode(png, cv2.IMREAD_UNCHANGED)
         decode.append(1e3 * (time.perf_counter() - t0))
 
-    cases, extra = [], {}
-    with _tracker(rig, probe, parallel) as tracker:
-        say(f"{size[0]}x{size[1]}: full search on each frame")
+    say(f"{size[0]}x{size[1]}: {tracked} tracked frames, and the search and the baseline on each frame, "
+        f"interleaved")
+    search_ms, search_err, search_tips = [], [], [None] * frames
+    base_ms, base_err = [], []
+    track_ms, track_err, track_tips, modes = [], [], [], []
+    # A second tracker for the searches, so that they leave the tracked sequence alone.
+    with _tracker(rig, probe, parallel) as tracker, _tracker(rig, probe, parallel) as searcher:
         for imgs in images[:2]:
-            tracker.search(imgs)
-        search_ms, search_err, search_tips = [], [], []
-        for k, imgs in enumerate(images):
-            t0 = time.perf_counter()
-            pose = tracker.search(imgs)
-            search_ms.append(1e3 * (time.perf_counter() - t0))
-            search_tips.append(pose.tip_world_mm if pose else None)
-            if pose:
-                search_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[k])))
-        cases.append(_case(size, "search", search_ms, search_err, frames))
-
-        say(f"{size[0]}x{size[1]}: {tracked} tracked frames")
-        tracker.reset()
+            searcher.search(imgs)
+            baseline_frame(rig, imgs, probe)
         for k in range(WARMUP_FRAMES):
             tracker.track(images[k % frames])
-        track_ms, track_err, same, modes = [], [], [], []
-        for n in range(tracked):
+        # One frame of the search and one of the baseline after every tracked/frames tracked
+        # frames: the machine's changes of speed within a run then fall on all three alike.
+        due = [j * tracked // frames for j in range(frames)]
+        j = 0
+        for n in range(tracked + 1):
+            while j < frames and due[j] <= n:
+                t0 = time.perf_counter()
+                pose = searcher.search(images[j])
+                search_ms.append(1e3 * (time.perf_counter() - t0))
+                if pose:
+                    search_tips[j] = pose.tip_world_mm
+                    search_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[j])))
+                t0 = time.perf_counter()
+                result = baseline_frame(rig, images[j], probe)
+                base_ms.append(1e3 * (time.perf_counter() - t0))
+                if result:
+                    base_err.append(float(np.linalg.norm(result.tip_world_mm - truth[j])))
+                j += 1
+            if n == tracked:
+                break
             k = (WARMUP_FRAMES + n) % frames
             t0 = time.perf_counter()
             pose, info = tracker.track(images[k])
@@ -211,23 +226,13 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
             modes.append(info.mode)
             if pose:
                 track_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[k])))
-                if search_tips[k] is not None:
-                    same.append(float(np.linalg.norm(pose.tip_world_mm - search_tips[k])))
-        case = _case(size, "tracked", track_ms, track_err, tracked)
-        case["tracked_share"] = modes.count("tracked") / len(modes)
-        cases.append(case)
-        extra["same_tip_as_search_max_mm"] = max(same) if same else float("nan")
-
-    say(f"{size[0]}x{size[1]}: baseline on each frame")
-    base_ms, base_err = [], []
-    baseline_frame(rig, images[0], probe)
-    for k, imgs in enumerate(images):
-        t0 = time.perf_counter()
-        result = baseline_frame(rig, imgs, probe)
-        base_ms.append(1e3 * (time.perf_counter() - t0))
-        if result:
-            base_err.append(float(np.linalg.norm(result.tip_world_mm - truth[k])))
-    cases.append(_case(size, "baseline", base_ms, base_err, frames))
+                track_tips.append((k, pose.tip_world_mm))
+    same = [float(np.linalg.norm(tip - search_tips[k])) for k, tip in track_tips if search_tips[k] is not None]
+    tracked_case = _case(size, "tracked", track_ms, track_err, tracked)
+    tracked_case["tracked_share"] = modes.count("tracked") / len(modes)
+    cases = [_case(size, "search", search_ms, search_err, frames), tracked_case,
+             _case(size, "baseline", base_ms, base_err, frames)]
+    extra = {"same_tip_as_search_max_mm": max(same) if same else float("nan")}
     extra["decode_png_ms"] = float(np.median(decode))
     extra["speedup_tracked_vs_baseline"] = cases[2]["median_ms"] / cases[1]["median_ms"]
     extra["tip_error_ratio_baseline_vs_tracked"] = cases[2]["tip_rms_mm"] / cases[1]["tip_rms_mm"]
