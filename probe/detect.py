@@ -316,12 +316,15 @@ def _mask_centroid(mask):
     return m10 / m00, m01 / m00
 
 
-def _silhouettes(image: np.ndarray, box: tuple[int, int, int, int], polarity: str):
-    """The region's levels and the outer contours of its pixels beyond the mid-level (region
-    coordinates): (outside, inside, contours), or None when nothing is beyond the outside level."""
+def _silhouettes(image: np.ndarray, box: tuple[int, int, int, int], polarity: str,
+                 levels: tuple[float, float] | None = None):
+    """The region's levels (or the ``levels`` given) and the outer contours of its pixels beyond
+    the mid-level (region coordinates): (outside, inside, contours), or None when nothing is beyond
+    the outside level."""
     c0, r0, c1, r1 = box
     roi = image[r0:r1, c0:c1]
-    levels = _levels(roi, polarity)
+    if levels is None:
+        levels = _levels(roi, polarity)
     if levels is None:
         return None
     outside, inside = levels
@@ -335,14 +338,16 @@ def _silhouettes(image: np.ndarray, box: tuple[int, int, int, int], polarity: st
     return outside, inside, contours
 
 
-def _settle_pass(image: np.ndarray, box: tuple[int, int, int, int], polarity: str, target: np.ndarray | None):
+def _settle_pass(image: np.ndarray, box: tuple[int, int, int, int], polarity: str, target: np.ndarray | None,
+                 levels: tuple[float, float] | None = None):
     """One pass of `blob_in_box`: the silhouette nearest ``target`` (default: the region's centre) and
-    the region re-drawn around it; (outside, inside, contour, bounding rect, new region) or None."""
+    the region re-drawn around it; (outside, inside, contour, bounding rect, new region) or None.
+    With ``levels`` (outside, inside) given instead of measured, only a guess of the new region."""
     height, width = image.shape
     c0, r0, c1, r1 = (int(v) for v in box)
     if c1 - c0 < 3 or r1 - r0 < 3:
         return None
-    shapes = _silhouettes(image, box, polarity)
+    shapes = _silhouettes(image, box, polarity, levels)
     if shapes is None or not shapes[2]:
         return None
     outside, inside, contours = shapes
@@ -363,6 +368,15 @@ def _settle_pass(image: np.ndarray, box: tuple[int, int, int, int], polarity: st
     else:
         settled = box_around((x + c0, y + r0, w, h), width, height)
     return outside, inside, contours[pick], rects[pick], settled
+
+
+def guess_region(image: np.ndarray, box: tuple[int, int, int, int], polarity: Literal["bright", "dark"],
+                 levels: tuple[float, float], near_px: np.ndarray) -> tuple[int, int, int, int] | None:
+    """Where `blob_in_box` will most likely settle, from one cheap pass at known ``levels``
+    (outside, inside; e.g. the sphere's in the last frame) instead of measured ones: a start
+    that then often settles in one pass. Where it starts changes no blob, only the passes."""
+    found = _settle_pass(image, box, polarity, np.asarray(near_px, dtype=np.float64), levels)
+    return None if found is None else found[-1]
 
 
 def blob_in_box(image: np.ndarray, box: tuple[int, int, int, int], polarity: Literal["bright", "dark"], *,

@@ -36,7 +36,7 @@ import numpy as np
 from calibration.camera import Camera
 from calibration.probe_file import ProbeGeometry
 from calibration.rig import Rig
-from probe.detect import Blob, Workspace, blob_in_box, box_around
+from probe.detect import Blob, Workspace, blob_in_box, box_around, guess_region
 from probe.locate import ImageResult, Rejected, SphereImage, locate_blobs, locate_in_image
 from probe.pose import (Candidate, PoseOptions, ProbePose, _apply, fit_rigid, pose_from_assignment, pose_from_views,
                         sphere_pair)
@@ -185,7 +185,8 @@ class ProbeTracker:
         if self._last is None:
             return self._search(images, started, "no pose to track from", (), 0.0, 0.0)
         predicted = self._predict()
-        lasts = [{j: (v.blob.box, v.centre_px, v.blob.polarity) for j, v in seen.items()} for seen in self._seen]
+        lasts = [{j: (v.blob.box, v.centre_px, v.blob.polarity, (v.blob.outside_level, v.blob.inside_level))
+                  for j, v in seen.items()} for seen in self._seen]
         views = self._each_view(images, "track", [(predicted, last) for last in lasts])
         locate_ms = 1e3 * (time.perf_counter() - started)
         view_ms = tuple(v.ms for v in views)
@@ -352,7 +353,7 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
 
     ``predicted`` is ``world_from_probe`` expected in this frame; ``last`` maps the probe
     sphere index of each sphere used in the last frame to its blob's region ``(c0, r0, c1,
-    r1)``, its centre image (2,) px and its polarity.
+    r1)``, its centre image (2,) px, its polarity and its levels (outside, inside).
     """
     t0 = time.perf_counter()
     radii = 0.5 * probe.sphere_diameters_mm
@@ -368,7 +369,7 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
         px_all = camera.normalised_to_pixels(rims[:, :2] / rims[:, 2:3])
     rim_px = px_all[:-len(radii)].reshape(len(radii), _RIM_SAMPLES, 2)
     centre_px = px_all[-len(radii):]
-    polarities = {j: polarity for j, (_, _, polarity) in last.items()}
+    polarities = {j: polarity for j, (_, _, polarity, _) in last.items()}
     default = max(set(polarities.values()), key=list(polarities.values()).count) if polarities else "bright"
     n = len(radii)
     finite = np.isfinite(rim_px).all(axis=(1, 2))
@@ -385,15 +386,17 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
             continue
         # A sphere the border cuts is tried too: its blob says so, as it does to the search.
         start = box_around((x0, y0, x1 - x0 + 1, y1 - y0 + 1), camera.width, camera.height)
+        near_px = np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)])
         if j in last and centre_ok[j]:
-            # Last frame's settled region moved with the sphere is most often this frame's too:
-            # then one pass confirms it (where it starts changes no result, only the passes).
-            (c0, r0, c1, r1), last_centre_px, _ = last[j]
+            # Last frame's settled region moved with the sphere, re-drawn round the silhouette
+            # that last frame's levels find in it, is most often where this frame's settles: then
+            # one pass confirms it (where it starts changes no result, only the passes).
+            (c0, r0, c1, r1), last_centre_px, polarity, levels = last[j]
             du, dv = (int(round(c - float(p))) for c, p in zip(centres[j], last_centre_px))
             moved = (max(c0 + du, 0), max(r0 + dv, 0), min(c1 + du, camera.width), min(r1 + dv, camera.height))
             if moved[2] - moved[0] >= 3 and moved[3] - moved[1] >= 3:
-                start = moved
-        starts[j] = start, np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)])
+                start = guess_region(image, moved, polarity, levels, near_px) or moved
+        starts[j] = start, near_px
     groups: dict[tuple, tuple[Blob, list[int]]] = {}
     missing: set[int] = set()
     memo: dict = {}

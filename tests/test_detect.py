@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from probe.detect import _levels, _mask_centroid, blob_in_box, find_blobs
+from probe.detect import _levels, _mask_centroid, blob_in_box, find_blobs, guess_region
 
 
 def _reference_levels(roi: np.ndarray, polarity: str) -> tuple[float, float] | None:
@@ -64,3 +64,23 @@ def test_shared_passes_change_no_blob():
         assert alone.box == blob.box
         assert np.array_equal(alone.mask, blob.mask)
         assert np.array_equal(alone.centre_px, blob.centre_px)
+
+
+def test_a_guessed_region_is_where_the_blob_settles_and_changes_no_blob():
+    """The tracker's cheap guess at last frame's levels: from a region shifted off the sphere it
+    lands on the settled region, and the blob from there is the blob from anywhere else."""
+    image = np.full((300, 400), 25, dtype=np.uint8)
+    cv2.circle(image, (190, 140), 45, 190, -1)
+    image = cv2.GaussianBlur(image, (0, 0), 0.9)
+    image = (image + np.random.default_rng(6).normal(0, 1.5, image.shape)).clip(0, 255).astype(np.uint8)
+    settled = blob_in_box(image, (120, 70, 260, 210), "bright")
+    c0, r0, c1, r1 = settled.box
+    levels = (settled.outside_level, settled.inside_level)
+    for dx, dy in ((6, -4), (-9, 3), (0, 7)):
+        shifted = (c0 + dx, r0 + dy, c1 + dx, r1 + dy)
+        guess = guess_region(image, shifted, "bright", levels, settled.centre_px)
+        assert guess == settled.box
+        again = blob_in_box(image, guess, "bright", near_px=settled.centre_px)
+        assert again.box == settled.box and np.array_equal(again.mask, settled.mask)
+    # Nothing beyond the given levels: no guess.
+    assert guess_region(image, (0, 0, 60, 60), "bright", levels, np.array([30.0, 30.0])) is None
