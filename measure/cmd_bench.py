@@ -13,9 +13,9 @@ frames:
 - ``baseline``: `measure.baseline.baseline_frame` (full-frame Canny,
   contours, fitEllipse centres, cv2.triangulatePoints, Kabsch).
 
-The three are interleaved (one frame of the search and one of the baseline
-after every few tracked frames), so that a change of the machine's speed during
-the run falls on all three alike.
+The three are interleaved (the search of a frame, a few tracked frames, the
+baseline of that frame, a few tracked frames, ...), so that a change of the
+machine's speed during the run falls on all three alike.
 
 Each gets the median and 99th percentile of its wall-clock time per stereo
 frame and the RMS tip error against ground truth, sqrt(sum |e|^2 / n) over the
@@ -199,24 +199,28 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
             baseline_frame(rig, imgs, probe)
         for k in range(WARMUP_FRAMES):
             tracker.track(images[k % frames])
-        # One frame of the search and one of the baseline after every tracked/frames tracked
-        # frames: the machine's changes of speed within a run then fall on all three alike.
-        due = [j * tracked // frames for j in range(frames)]
-        j = 0
+        # The search of frame j, then after half the interval the baseline of frame j, each after a
+        # few tracked frames (one right after the other slows the second by a tenth): the machine's
+        # changes of speed within a run then fall on all three alike.
+        due_search = [j * tracked // frames for j in range(frames)]
+        due_base = [(2 * j + 1) * tracked // (2 * frames) for j in range(frames)]
+        js = jb = 0
         for n in range(tracked + 1):
-            while j < frames and due[j] <= n:
+            while js < frames and due_search[js] <= n:
                 t0 = time.perf_counter()
-                pose = searcher.search(images[j])
+                pose = searcher.search(images[js])
                 search_ms.append(1e3 * (time.perf_counter() - t0))
                 if pose:
-                    search_tips[j] = pose.tip_world_mm
-                    search_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[j])))
+                    search_tips[js] = pose.tip_world_mm
+                    search_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[js])))
+                js += 1
+            while jb < frames and due_base[jb] <= n and jb < js:
                 t0 = time.perf_counter()
-                result = baseline_frame(rig, images[j], probe)
+                result = baseline_frame(rig, images[jb], probe)
                 base_ms.append(1e3 * (time.perf_counter() - t0))
                 if result:
-                    base_err.append(float(np.linalg.norm(result.tip_world_mm - truth[j])))
-                j += 1
+                    base_err.append(float(np.linalg.norm(result.tip_world_mm - truth[jb])))
+                jb += 1
             if n == tracked:
                 break
             k = (WARMUP_FRAMES + n) % frames
