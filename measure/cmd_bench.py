@@ -13,9 +13,10 @@ frames:
 - ``baseline``: `measure.baseline.baseline_frame` (full-frame Canny,
   contours, fitEllipse centres, cv2.triangulatePoints, Kabsch).
 
-The three are interleaved (the search of a frame, a few tracked frames, the
-baseline of that frame, a few tracked frames, ...), so that a change of the
-machine's speed during the run falls on all three alike.
+The three are interleaved in eight rounds (a few frames' searches, tracked
+frames, the same frames' baselines, tracked frames), so that a change of the
+machine's speed during the run falls on all three alike; the first tracked frame
+after the others is tracked but not timed (it pays for the caches they emptied).
 
 Each gets the median and 99th percentile of its wall-clock time per stereo
 frame and the RMS tip error against ground truth, sqrt(sum |e|^2 / n) over the
@@ -52,6 +53,8 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 RESOLUTIONS = "4872x3248,2448x2048"
 SETTINGS = RenderSettings(bit_depth=8, blur_sigma_px=0.9, noise_dn=2.0)
 WARMUP_FRAMES = 10
+# Rounds of search, tracked, baseline, tracked frames in one run.
+SEGMENTS = 8
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -199,38 +202,46 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
             baseline_frame(rig, imgs, probe)
         for k in range(WARMUP_FRAMES):
             tracker.track(images[k % frames])
-        # The search of frame j, then after half the interval the baseline of frame j, each after a
-        # few tracked frames (one right after the other slows the second by a tenth): the machine's
-        # changes of speed within a run then fall on all three alike.
-        due_search = [j * tracked // frames for j in range(frames)]
-        due_base = [(2 * j + 1) * tracked // (2 * frames) for j in range(frames)]
-        js = jb = 0
-        for n in range(tracked + 1):
-            while js < frames and due_search[js] <= n:
+        # Eight rounds of: a few frames' searches, tracked frames, the same frames' baselines, tracked
+        # frames; so a change of the machine's speed within a run falls on all three alike. The first
+        # tracked frame after the others is not timed: it pays for the caches they emptied, which a
+        # stream of tracked frames does not (and a baseline straight after a search ran 13 % slower).
+        rounds = np.array_split(np.arange(frames), min(SEGMENTS, frames))
+        parts = [len(p) for p in np.array_split(np.arange(tracked), 2 * len(rounds))]
+        step = 0
+
+        def track_block(count: int) -> None:
+            nonlocal step
+            for n in range(count + 1):
+                k = (WARMUP_FRAMES + step) % frames
+                step += 1
                 t0 = time.perf_counter()
-                pose = searcher.search(images[js])
+                pose, info = tracker.track(images[k])
+                ms = 1e3 * (time.perf_counter() - t0)
+                if n == 0:
+                    continue
+                track_ms.append(ms)
+                modes.append(info.mode)
+                if pose:
+                    track_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[k])))
+                    track_tips.append((k, pose.tip_world_mm))
+
+        for r, chunk in enumerate(rounds):
+            for j in chunk.tolist():
+                t0 = time.perf_counter()
+                pose = searcher.search(images[j])
                 search_ms.append(1e3 * (time.perf_counter() - t0))
                 if pose:
-                    search_tips[js] = pose.tip_world_mm
-                    search_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[js])))
-                js += 1
-            while jb < frames and due_base[jb] <= n and jb < js:
+                    search_tips[j] = pose.tip_world_mm
+                    search_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[j])))
+            track_block(parts[2 * r])
+            for j in chunk.tolist():
                 t0 = time.perf_counter()
-                result = baseline_frame(rig, images[jb], probe)
+                result = baseline_frame(rig, images[j], probe)
                 base_ms.append(1e3 * (time.perf_counter() - t0))
                 if result:
-                    base_err.append(float(np.linalg.norm(result.tip_world_mm - truth[jb])))
-                jb += 1
-            if n == tracked:
-                break
-            k = (WARMUP_FRAMES + n) % frames
-            t0 = time.perf_counter()
-            pose, info = tracker.track(images[k])
-            track_ms.append(1e3 * (time.perf_counter() - t0))
-            modes.append(info.mode)
-            if pose:
-                track_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[k])))
-                track_tips.append((k, pose.tip_world_mm))
+                    base_err.append(float(np.linalg.norm(result.tip_world_mm - truth[j])))
+            track_block(parts[2 * r + 1])
     same = [float(np.linalg.norm(tip - search_tips[k])) for k, tip in track_tips if search_tips[k] is not None]
     tracked_case = _case(size, "tracked", track_ms, track_err, tracked)
     tracked_case["tracked_share"] = modes.count("tracked") / len(modes)
