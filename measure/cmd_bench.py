@@ -172,17 +172,19 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
     say(f"{size[0]}x{size[1]}: rendering {frames} stereo frames")
     with ProcessPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
         rendered = list(pool.map(_render, [(rig, probe, p, seed * 100003 + k) for k, p in enumerate(poses)]))
-    if parallel == "processes":
-        # Held in shared memory, as a frame source feeding view processes would hold them.
-        try:
-            held = shared_empty((frames, len(rig)) + rendered[0][0].shape, rendered[0][0].dtype)
-        except OSError as exc:
+    # Held in shared memory whatever the mode, as a frame source feeding view processes would hold
+    # them: every method then reads the same memory.
+    try:
+        held = shared_empty((frames, len(rig)) + rendered[0][0].shape, rendered[0][0].dtype)
+    except OSError as exc:
+        if parallel == "processes":
             raise UserError(f"--parallel processes: no shared memory for the frames: {exc}") from None
-        for k, views in enumerate(rendered):
-            for v, image in enumerate(views):
-                held[k, v] = image
-        rendered = [list(held[k]) for k in range(frames)]
-    images = rendered
+        held = np.empty((frames, len(rig)) + rendered[0][0].shape, rendered[0][0].dtype)
+    for k, views in enumerate(rendered):
+        for v, image in enumerate(views):
+            held[k, v] = image
+    del rendered
+    images = [list(held[k]) for k in range(frames)]
     ok, png = cv2.imencode(".png", images[0][0])
     decode = []
     for _ in range(10):
@@ -195,6 +197,7 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
     search_ms, search_err, search_tips = [], [], [None] * frames
     base_ms, base_err = [], []
     track_ms, track_err, track_tips, modes = [], [], [], []
+    opencv_threads = cv2.getNumThreads()
     # A second tracker for the searches, so that they leave the tracked sequence alone.
     with _tracker(rig, probe, parallel) as tracker, _tracker(rig, probe, parallel) as searcher:
         for imgs in images[:2]:
@@ -235,12 +238,16 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
                     search_tips[j] = pose.tip_world_mm
                     search_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[j])))
             track_block(parts[2 * r])
+            # The baseline as users would run it, with OpenCV's own threads, whatever the tracker set.
+            tracker_threads = cv2.getNumThreads()
+            cv2.setNumThreads(opencv_threads)
             for j in chunk.tolist():
                 t0 = time.perf_counter()
                 result = baseline_frame(rig, images[j], probe)
                 base_ms.append(1e3 * (time.perf_counter() - t0))
                 if result:
                     base_err.append(float(np.linalg.norm(result.tip_world_mm - truth[j])))
+            cv2.setNumThreads(tracker_threads)
             track_block(parts[2 * r + 1])
     same = [float(np.linalg.norm(tip - search_tips[k])) for k, tip in track_tips if search_tips[k] is not None]
     tracked_case = _case(size, "tracked", track_ms, track_err, tracked)
