@@ -106,7 +106,9 @@ class ProbeTracker:
         views at once each ran about 1.3x slower there, and a view's result took about 1.4 ms
         to pass between processes. `spherecmm bench --parallel` measures a machine.
 
-    Use as a context manager, or call `close`, to stop the processes and threads.
+    Use as a context manager, or call `close`, to stop the processes and threads. As with any
+    spawned process, a script that tracks with processes guards its entry point
+    (``if __name__ == "__main__":``), since each view process imports the script's module.
     """
 
     def __init__(self, rig: Rig, probe: ProbeGeometry, *, options: PoseOptions = PoseOptions(),
