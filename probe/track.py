@@ -393,11 +393,11 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
             # Last frame's settled region moved with the sphere, re-drawn round the silhouette
             # that last frame's levels find in it, is most often where this frame's settles: then
             # one pass confirms it (where it starts changes no result, only the passes).
-            (c0, r0, c1, r1), last_centre_px, polarity, levels = last[j]
+            (c0, r0, c1, r1), last_centre_px, _, levels = last[j]
             du, dv = (int(round(c - float(p))) for c, p in zip(centres[j], last_centre_px))
             moved = (max(c0 + du, 0), max(r0 + dv, 0), min(c1 + du, camera.width), min(r1 + dv, camera.height))
             if moved[2] - moved[0] >= 3 and moved[3] - moved[1] >= 3:
-                start = guess_region(image, moved, polarity, levels, near_px) or moved
+                start = guess_region(image, moved, polarities[j], levels, near_px) or moved
         starts[j] = start, near_px
     groups: dict[tuple, tuple[Blob, list[int]]] = {}
     missing: set[int] = set()

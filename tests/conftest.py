@@ -93,6 +93,16 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
 
 
+def arc_cutting_polygon(centre_px: np.ndarray, radius_px: float, *, direction_deg: float = 30.0,
+                        arc_deg: float = 108.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A half-plane (a large quadrilateral, px) whose edge cuts ``arc_deg`` off a circle round
+    ``centre_px`` on the side ``direction_deg``: (polygon (4, 2), a point of the edge, its normal)."""
+    n = np.array([np.cos(np.radians(direction_deg)), np.sin(np.radians(direction_deg))])
+    t = np.array([-n[1], n[0]])
+    p0 = np.asarray(centre_px, dtype=np.float64) + n * radius_px * np.cos(np.radians(arc_deg / 2))
+    return np.array([p0 - 200 * t, p0 + 200 * t, p0 + 200 * t + 150 * n, p0 - 200 * t + 150 * n]), p0, n
+
+
 def rim_distance_px(camera: Camera, points_px: np.ndarray, axis_cam: np.ndarray, half_angle_rad: float) -> np.ndarray:
     """Signed distance (N,) of distorted pixel points to the true rim, px (positive outside).
 

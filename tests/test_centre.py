@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import angle_between, rim_rays_cam, true_cone, unit
+from conftest import angle_between, arc_cutting_polygon, rim_rays_cam, true_cone, unit
 from probe.centre import (
     MAX_HALF_ANGLE_RAD,
     METHODS,
@@ -344,11 +344,7 @@ OCCLUDED_SEEDS = range(6)
 def occluded(small_camera):
     """MID with a half-plane occluder whose edge cuts off a 108 degree arc (30 % of the rim)."""
     truth = render_view(small_camera, [MID], settings=RenderSettings(noise_dn=0.0)).truths[0]
-    r_px = small_camera.focal_px * np.tan(truth.half_angle_rad)
-    n = np.array([np.cos(np.radians(30)), np.sin(np.radians(30))])
-    t = np.array([-n[1], n[0]])
-    p0 = truth.centre_px + n * r_px * np.cos(np.radians(54))
-    poly = np.array([p0 - 200 * t, p0 + 200 * t, p0 + 200 * t + 150 * n, p0 - 200 * t + 150 * n])
+    poly, p0, n = arc_cutting_polygon(truth.centre_px, small_camera.focal_px * np.tan(truth.half_angle_rad))
     images = [render_view(small_camera, [MID], occluders=[Occluder(poly)], rng=np.random.default_rng(seed)).image
               for seed in OCCLUDED_SEEDS]
     return truth, p0, n, images

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates, median_filter
 
-from conftest import rim_distance_px, true_cone
+from conftest import arc_cutting_polygon, rim_distance_px, true_cone
 from probe.detect import Blob, find_blobs
 from probe.edges import (_BAND_HALF, _BAND_KERNEL, _BAND_ROW_HALF, _argsort_stable, _band_spans, _mask_bbox,
                          _mask_runs, _median, _pseudo_angle, _smooth_along, _window_half, rim_edges)
@@ -276,11 +276,7 @@ def _reference_rim_edges(image, blob, max_blur_sigma_px=1.5, min_contrast_fracti
 
 def _occluded_image(camera):
     truth = render_view(camera, [MID_SPHERE], settings=RenderSettings(noise_dn=0.0)).truths[0]
-    r_px = camera.focal_px * np.tan(truth.half_angle_rad)
-    n = np.array([np.cos(np.radians(30)), np.sin(np.radians(30))])
-    t = np.array([-n[1], n[0]])
-    p0 = truth.centre_px + n * r_px * np.cos(np.radians(54))
-    poly = np.array([p0 - 200 * t, p0 + 200 * t, p0 + 200 * t + 150 * n, p0 - 200 * t + 150 * n])
+    poly, _, _ = arc_cutting_polygon(truth.centre_px, camera.focal_px * np.tan(truth.half_angle_rad))
     return render_view(camera, [MID_SPHERE], occluders=[Occluder(poly)], rng=np.random.default_rng(3)).image
 
 
