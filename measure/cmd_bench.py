@@ -47,7 +47,6 @@ from measure.simulate import path_poses, render_probe
 from probe.render import RenderSettings
 from probe.shared import shared_empty
 from probe.track import ProbeTracker
-from probe.views import ViewProcessError
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 RESOLUTIONS = "4872x3248,2448x2048"
@@ -71,9 +70,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"stereo image sizes (default {RESOLUTIONS})")
     p.add_argument("--rig", help="rig file whose cameras are scaled to each size (default: configs/rig.toml)")
     p.add_argument("--probe", help="probe file (default: configs/probe.toml)")
-    p.add_argument("--parallel", choices=("none", "processes", "threads"), default="none",
-                   help="how the tracker runs the views: one after the other (default), each view after the "
-                        "first in a process of its own, or a pool of one thread per camera")
+    p.add_argument("--parallel", choices=("processes", "none", "threads"), default="processes",
+                   help="how the tracker runs the views: each view after the first in a process of its own "
+                        "(default), one after the other, or a pool of one thread per camera")
     p.add_argument("--memory-frames", type=int, default=0, metavar="N",
                    help="also run N tracked frames on the smallest size and report the resident-set growth")
     p.add_argument("--seed", type=int, default=1, help="seed of the image noise")
@@ -249,6 +248,9 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
                     base_err.append(float(np.linalg.norm(result.tip_world_mm - truth[j])))
             cv2.setNumThreads(tracker_threads)
             track_block(parts[2 * r + 1])
+        if parallel == "processes" and len(tracker.process_ids) < len(rig) - 1:
+            raise UserError("--parallel processes: a view process stopped during the bench, so its figures "
+                            "are not those of processes (see the warning above)")
     same = [float(np.linalg.norm(tip - search_tips[k])) for k, tip in track_tips if search_tips[k] is not None]
     tracked_case = _case(size, "tracked", track_ms, track_err, tracked)
     tracked_case["tracked_share"] = modes.count("tracked") / len(modes)
@@ -262,10 +264,12 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
 
 
 def _tracker(rig: Rig, probe: ProbeGeometry, parallel: str) -> ProbeTracker:
-    try:
-        return ProbeTracker(rig, probe, parallel=parallel)
-    except ViewProcessError as exc:
-        raise UserError(f"--parallel {parallel}: {exc}") from None
+    tracker = ProbeTracker(rig, probe, parallel=parallel)
+    if parallel == "processes" and len(tracker.process_ids) < len(rig) - 1:
+        # The tracker would go on in one process; a bench of processes must not report that.
+        tracker.close()
+        raise UserError("--parallel processes: the view processes could not start (see the warning above)")
+    return tracker
 
 
 def _case(size, method: str, ms: list[float], errors: list[float], frames: int) -> dict:

@@ -95,16 +95,17 @@ class ProbeTracker:
         Gates and tolerances of the pose (as for `probe.pose.track_frame`).
     min_radius_px : float
         Smallest sphere image of the full search, px.
-    parallel : {"none", "processes", "threads"}
-        How the views run: one after the other (the default); the first in this process and
-        each other in a process of its own (`probe.views`; an image in shared memory,
-        `probe.shared.shared_empty`, goes to it without a copy, any other is copied, and
-        OpenCV runs one thread in each process until `close`); or in a pool of one thread per
-        camera. The results are the same, bit for bit; only the time differs. On the 2-core
-        virtual machine of docs/realtime.md one after the other was the fastest (7.1-7.6 ms
-        median a tracked frame, against 8.0-9.1 ms in processes and 9.9 ms in threads): two
-        views at once each ran about 1.3x slower there, and a view's result took about 1.4 ms
-        to pass between processes. `spherecmm bench --parallel` measures a machine.
+    parallel : {"processes", "none", "threads"}
+        How the views run: the first in this process and each other in a process of its own
+        (the default; `probe.views`: an image in shared memory, `probe.shared.shared_empty`,
+        goes to it without a copy, any other is copied, and OpenCV runs one thread in each
+        process until `close`); one after the other in this process; or in a pool of one thread
+        per camera. The results are the same, bit for bit; only the time differs. On the 2-core
+        virtual machine of docs/realtime.md, processes were the fastest once each side polls
+        for the other's message instead of sleeping (`probe.views.SPIN_S`): in benches run
+        alternately, 5.4-7.0 ms median a tracked frame against 7.1-9.9 ms one after the other.
+        A view process that cannot start or stops is replaced by this process, with a warning.
+        `spherecmm bench --parallel` measures a machine.
 
     Use as a context manager, or call `close`, to stop the processes and threads. As with any
     spawned process, a script that tracks with processes guards its entry point
@@ -112,7 +113,7 @@ class ProbeTracker:
     """
 
     def __init__(self, rig: Rig, probe: ProbeGeometry, *, options: PoseOptions = PoseOptions(),
-                 min_radius_px: float = 8.0, parallel: Parallel = "none") -> None:
+                 min_radius_px: float = 8.0, parallel: Parallel = "processes") -> None:
         if len(rig) < 2:
             raise ValueError(f"tracking needs a rig of 2 or more cameras, got {len(rig)}")
         if parallel not in ("processes", "threads", "none"):
@@ -131,13 +132,13 @@ class ProbeTracker:
             # Each view has a core of its own: OpenCV's threads would only compete with the others.
             self._cv_threads = cv2.getNumThreads()
             cv2.setNumThreads(1)
-            try:
-                for k, cam in enumerate(rig.cameras[1:], start=1):
+            for k, cam in enumerate(rig.cameras[1:], start=1):
+                try:
                     self._processes[k] = ViewProcess(view_job, (cam, probe, self.min_radius_px),
                                                      name=f"spherecmm-view-{cam.name}")
-            except OSError as exc:
-                self.close()
-                raise ViewProcessError(f"could not start a view process: {exc}") from None
+                except OSError as exc:
+                    log.warning("could not start a view process (%s); camera %s is located in the main process",
+                                exc, cam.name)
         self.reset()
 
     # ----------------------------------------------------------------- state

@@ -14,6 +14,7 @@ import logging
 import multiprocessing
 import pickle
 import threading
+import time
 import weakref
 from typing import Any, Callable
 
@@ -23,6 +24,9 @@ log = logging.getLogger(__name__)
 
 # Seconds a view process may take to start (interpreter, numpy, OpenCV, cached kernels).
 START_TIMEOUT_S = 120.0
+# Seconds each side polls for the other's message before it sleeps: on a virtual machine a
+# sleeping process took 0.2-0.5 ms to wake, a tenth of a view.
+SPIN_S = 0.005
 
 
 class ViewProcessError(RuntimeError):
@@ -37,7 +41,8 @@ class ViewProcess:
     once; `result` waits for the answer (the job's exception is raised here).
     """
 
-    def __init__(self, job: Callable, context: tuple, *, name: str = "spherecmm-view") -> None:
+    def __init__(self, job: Callable, context: tuple, *, name: str = "spherecmm-view",
+                 spin_s: float = SPIN_S) -> None:
         ctx = multiprocessing.get_context("spawn")
         requests, self._requests = ctx.Pipe(duplex=False)
         self._results, results = ctx.Pipe(duplex=False)
@@ -45,7 +50,9 @@ class ViewProcess:
         # this process to read it.
         for conn in (requests, results):
             _widen(conn)
-        self._process = ctx.Process(target=_serve, args=(requests, results, job, context), name=name, daemon=True)
+        self._spin_s = float(spin_s)
+        self._process = ctx.Process(target=_serve, args=(requests, results, job, context, self._spin_s), name=name,
+                                    daemon=True)
         self._process.start()
         requests.close()
         results.close()
@@ -83,6 +90,7 @@ class ViewProcess:
             if not self._busy:
                 raise RuntimeError("no call was submitted")
             self._busy = False
+            _spin(self._results, self._spin_s)
             status, value = self._receive()
         if status == "error":
             raise value
@@ -133,7 +141,17 @@ def _stop(requests, results, process) -> None:
     results.close()
 
 
-def _serve(requests, results, job: Callable, context: tuple) -> None:
+def _spin(conn, seconds: float) -> None:
+    """Poll ``conn`` for up to ``seconds`` (returns at once when a message is there)."""
+    if seconds <= 0 or conn.poll(0):
+        return
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        if conn.poll(0):
+            return
+
+
+def _serve(requests, results, job: Callable, context: tuple, spin_s: float) -> None:
     """The worker's loop: map each image, run the job, send back ("ok", result) or ("error", exc)."""
     import cv2
 
@@ -143,6 +161,7 @@ def _serve(requests, results, job: Callable, context: tuple) -> None:
     try:
         results.send(("ready", None))
         while True:
+            _spin(requests, spin_s)
             try:
                 message = requests.recv()
             except (EOFError, OSError):

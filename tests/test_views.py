@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import gc
 import logging
+import multiprocessing
+import multiprocessing.spawn
 import os
 import signal
 from multiprocessing import shared_memory
@@ -185,6 +187,25 @@ def test_the_tracker_goes_on_when_a_view_process_dies(lap, caplog):
         assert np.linalg.norm(pose.tip_world_mm - search.tip_world_mm) < 1e-6
         pose, info = tracker.track(lap[4])
         assert info.mode == "tracked" and pose
+
+
+def test_the_tracker_goes_on_when_no_view_process_can_start(lap, caplog):
+    """The interpreter a view process would run cannot be executed: the tracker warns and locates
+    every view in this process from the first frame on, with the same poses."""
+    python = multiprocessing.spawn.get_executable()
+    multiprocessing.set_executable("/nonexistent/python3")
+    try:
+        tracker = ProbeTracker(RIG, PROBE, parallel="processes")
+    finally:
+        multiprocessing.set_executable(python)
+    with tracker, caplog.at_level(logging.WARNING, logger="probe.track"):
+        poses = [tracker.track(images) for images in lap[:3]]
+        assert tracker.process_ids == ()
+        assert any("main process" in r.message for r in caplog.records)
+    with ProbeTracker(RIG, PROBE, parallel="none") as plain:
+        for (a, ia), images in zip(poses, lap[:3]):
+            b, ib = plain.track(images)
+            assert ia.mode == ib.mode and np.array_equal(a.tip_world_mm, b.tip_world_mm)
 
 
 def test_a_wrong_parallel_mode_is_a_value_error():
