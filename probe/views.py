@@ -4,7 +4,10 @@ A view's work is about a hundred short calls (OpenCV filters and compiled
 kernels of 10-100 us, with Python between them); threads in one process take the
 interpreter's lock in turns between those calls and give no speed-up, separate
 processes do. The images stay where they are: a `ViewProcess` is sent a
-reference into shared memory (`probe.shared`) and returns the view's result.
+reference into shared memory (`probe.shared`) and returns the view's result,
+whose arrays (60 of them for five spheres, about 300 kB) come back through a
+shared block of their own and only the rest through the pipe (pickle protocol 5's
+out-of-band buffers).
 """
 
 from __future__ import annotations
@@ -18,7 +21,9 @@ import time
 import weakref
 from typing import Any, Callable
 
-from probe.shared import Attached, Staging
+import numpy as np
+
+from probe.shared import Attached, Staging, reference, shared_empty
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +32,11 @@ START_TIMEOUT_S = 120.0
 # Seconds each side polls for the other's message before it sleeps: on a virtual machine a
 # sleeping process took 0.2-0.5 ms to wake, a tenth of a view.
 SPIN_S = 0.005
+# Bytes of the block a view process returns its result's arrays through; a larger result goes
+# whole through the pipe.
+RESULT_BYTES = 8 << 20
+# Each array's place in that block is a multiple of this (aligned for any type).
+_ALIGN = 64
 
 
 class ViewProcessError(RuntimeError):
@@ -51,8 +61,9 @@ class ViewProcess:
         for conn in (requests, results):
             _widen(conn)
         self._spin_s = float(spin_s)
-        self._process = ctx.Process(target=_serve, args=(requests, results, job, context, self._spin_s), name=name,
-                                    daemon=True)
+        self._arrays = shared_empty((RESULT_BYTES,), np.uint8)
+        self._process = ctx.Process(target=_serve, args=(requests, results, job, context, self._spin_s,
+                                                         reference(self._arrays)), name=name, daemon=True)
         self._process.start()
         requests.close()
         results.close()
@@ -94,6 +105,10 @@ class ViewProcess:
             status, value = self._receive()
         if status == "error":
             raise value
+        if status == "ok-arrays":
+            payload, spans = value
+            # Copied out: the block is written again by the next call.
+            value = pickle.loads(payload, buffers=[bytearray(self._arrays[a:a + n]) for a, n in spans])
         return value
 
     def close(self) -> None:
@@ -151,13 +166,16 @@ def _spin(conn, seconds: float) -> None:
             return
 
 
-def _serve(requests, results, job: Callable, context: tuple, spin_s: float) -> None:
-    """The worker's loop: map each image, run the job, send back ("ok", result) or ("error", exc)."""
+def _serve(requests, results, job: Callable, context: tuple, spin_s: float, arrays_ref) -> None:
+    """The worker's loop: map each image, run the job, send back ("ok-arrays", (pickle, spans)) with
+    the result's arrays in the shared block at ``spans`` (offset, bytes), ("ok", result) when they do
+    not fit, or ("error", exc)."""
     import cv2
 
     # One core per view: OpenCV's own threads would only compete with the other views.
     cv2.setNumThreads(1)
     attached = Attached()
+    arrays = attached.array(arrays_ref)
     try:
         results.send(("ready", None))
         while True:
@@ -174,9 +192,27 @@ def _serve(requests, results, job: Callable, context: tuple, spin_s: float) -> N
             except Exception as exc:  # the caller gets the job's own exception
                 out = ("error", exc)
             try:
+                if out[0] == "ok":
+                    out = _through(arrays, out[1])
                 results.send(out)
             except (TypeError, AttributeError, pickle.PicklingError) as exc:
                 results.send(("error", RuntimeError(f"view process result could not be sent: {exc}")))
             del out
     finally:
         attached.close()
+
+
+def _through(arrays: np.ndarray, result: Any) -> tuple[str, Any]:
+    """The message for a result: its pickle with its arrays' bytes written into ``arrays``, or the
+    result itself when they do not fit."""
+    buffers: list[pickle.PickleBuffer] = []
+    payload = pickle.dumps(result, protocol=5, buffer_callback=buffers.append)
+    spans, at = [], 0
+    for buffer in buffers:
+        raw = buffer.raw()
+        if at + raw.nbytes > arrays.size:
+            return "ok", result
+        arrays[at:at + raw.nbytes] = np.frombuffer(raw, np.uint8)
+        spans.append((at, raw.nbytes))
+        at += -(-raw.nbytes // _ALIGN) * _ALIGN
+    return "ok-arrays", (payload, spans)
