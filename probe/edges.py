@@ -36,6 +36,7 @@ Image and Vision Computing 31 (2013) 72-90, doi:10.1016/j.imavis.2012.10.005.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -81,6 +82,7 @@ _BYTE_SELECT = np.array([([i for i in range(8) if b >> i & 1] + [0] * 8)[:8] for
 _EXACT_IN_FLOAT32 = (np.uint8, np.int8, np.uint16, np.int16)
 
 
+@functools.lru_cache(maxsize=64)
 def _window_half(blur_sigma_px: float) -> int:
     # The window must reach past the blurred step on both sides, plus one pixel
     # of slope across the three columns and one of placement error.
