@@ -73,6 +73,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--parallel", choices=("processes", "none", "threads"), default="processes",
                    help="how the tracker runs the views: each view after the first in a process of its own "
                         "(default), one after the other, or a pool of one thread per camera")
+    p.add_argument("--rate", type=float, default=0.0, metavar="HZ",
+                   help="feed the tracked frames at this rate, as a camera would (default 0: back to back)")
     p.add_argument("--memory-frames", type=int, default=0, metavar="N",
                    help="also run N tracked frames on the smallest size and report the resident-set growth")
     p.add_argument("--seed", type=int, default=1, help="seed of the image noise")
@@ -163,7 +165,7 @@ def _rss_mb(pid: int | str = "self") -> float:
 
 
 def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, frames: int, tracked: int,
-                     parallel: str, seed: int, say) -> tuple[list[dict], dict, list]:
+                     parallel: str, seed: int, say, rate_hz: float = 0.0) -> tuple[list[dict], dict, list]:
     """The three cases at one size; returns the cases, extra figures and the rendered frames."""
     rig = scaled_rig(rig, *size)
     poses = path_poses(frames, rig, probe)
@@ -191,7 +193,8 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
         cv2.imdecode(png, cv2.IMREAD_UNCHANGED)
         decode.append(1e3 * (time.perf_counter() - t0))
 
-    say(f"{size[0]}x{size[1]}: {tracked} tracked frames, and the search and the baseline on each frame, "
+    paced = f" fed at {rate_hz:g} Hz" if rate_hz > 0 else ""
+    say(f"{size[0]}x{size[1]}: {tracked} tracked frames{paced}, and the search and the baseline on each frame, "
         f"interleaved")
     search_ms, search_err, search_tips = [], [], [None] * frames
     base_ms, base_err = [], []
@@ -214,9 +217,15 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
 
         def track_block(count: int) -> None:
             nonlocal step
+            due = time.perf_counter()
             for n in range(count + 1):
                 k = (WARMUP_FRAMES + step) % frames
                 step += 1
+                if rate_hz > 0:
+                    # The next frame arrives a period after the last one did, as from a camera.
+                    due += 1.0 / rate_hz
+                    while time.perf_counter() < due:
+                        time.sleep(min(due - time.perf_counter(), 0.001))
                 t0 = time.perf_counter()
                 pose, info = tracker.track(images[k])
                 ms = 1e3 * (time.perf_counter() - t0)
@@ -228,6 +237,9 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
                     track_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[k])))
                     track_tips.append((k, pose.tip_world_mm))
 
+        # Each tracker's view processes rest while the others are timed, so that their polling
+        # cores slow none of the others.
+        tracker.rest()
         for r, chunk in enumerate(rounds):
             for j in chunk.tolist():
                 t0 = time.perf_counter()
@@ -236,7 +248,9 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
                 if pose:
                     search_tips[j] = pose.tip_world_mm
                     search_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[j])))
+            searcher.rest()
             track_block(parts[2 * r])
+            tracker.rest()
             # The baseline as users would run it, with OpenCV's own threads, whatever the tracker set.
             tracker_threads = cv2.getNumThreads()
             cv2.setNumThreads(opencv_threads)
@@ -248,6 +262,7 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
                     base_err.append(float(np.linalg.norm(result.tip_world_mm - truth[j])))
             cv2.setNumThreads(tracker_threads)
             track_block(parts[2 * r + 1])
+            tracker.rest()
         if parallel == "processes" and len(tracker.process_ids) < len(rig) - 1:
             raise UserError("--parallel processes: a view process stopped during the bench, so its figures "
                             "are not those of processes (see the warning above)")
@@ -256,7 +271,7 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
     tracked_case["tracked_share"] = modes.count("tracked") / len(modes)
     cases = [_case(size, "search", search_ms, search_err, frames), tracked_case,
              _case(size, "baseline", base_ms, base_err, frames)]
-    extra = {"same_tip_as_search_max_mm": max(same) if same else float("nan")}
+    extra = {"same_tip_as_search_max_mm": max(same) if same else float("nan"), "tracked_rate_hz": rate_hz}
     extra["decode_png_ms"] = float(np.median(decode))
     extra["speedup_tracked_vs_baseline"] = cases[2]["median_ms"] / cases[1]["median_ms"]
     extra["tip_error_ratio_baseline_vs_tracked"] = cases[2]["tip_rms_mm"] / cases[1]["tip_rms_mm"]
@@ -309,6 +324,8 @@ def run(args: argparse.Namespace) -> int:
     sizes = _resolutions(args.resolutions)
     if args.frames < 4 or args.tracked < 1:
         raise UserError("--frames must be at least 4 and --tracked at least 1")
+    if not (np.isfinite(args.rate) and args.rate >= 0):
+        raise UserError(f"--rate must be a frame rate in Hz, 0 or more, got {args.rate}")
     rig = load_rig(args.rig or CONFIGS / "rig.toml")
     probe = load_probe(args.probe or CONFIGS / "probe.toml")
     if len(rig) < 2:
@@ -322,7 +339,7 @@ def run(args: argparse.Namespace) -> int:
     cases, per_size, last = [], {}, None
     for size in sizes:
         c, extra, images = bench_resolution(rig, probe, size, frames=args.frames, tracked=args.tracked,
-                                            parallel=args.parallel, seed=args.seed, say=say)
+                                            parallel=args.parallel, seed=args.seed, say=say, rate_hz=args.rate)
         cases += c
         per_size[f"{size[0]}x{size[1]}"] = extra
         last = (size, images)

@@ -159,6 +159,14 @@ class ProbeTracker:
             cv2.setNumThreads(self._cv_threads)
             self._cv_threads = None
 
+    def rest(self) -> None:
+        """Let the view processes stop polling for the next frame until it comes: a caller that
+        turns to other work for a while (longer than `probe.views.SPIN_S`) should say so, as a
+        polling core slows that work; the next frame then pays each process's wake-up."""
+        for proc in self._processes:
+            if proc is not None:
+                proc.rest()
+
     @property
     def process_ids(self) -> tuple[int, ...]:
         """The view processes' ids (none unless ``parallel`` is "processes")."""

@@ -30,13 +30,17 @@ log = logging.getLogger(__name__)
 # Seconds a view process may take to start (interpreter, numpy, OpenCV, cached kernels).
 START_TIMEOUT_S = 120.0
 # Seconds each side polls for the other's message before it sleeps: on a virtual machine a
-# sleeping process took 0.2-0.5 ms to wake, a tenth of a view.
-SPIN_S = 0.005
+# sleeping process took 0.2-0.5 ms to wake, a tenth of a view, and frames fed at 60 Hz paid about
+# 1 ms each with a 5 ms poll. This covers a camera's frame interval down to 50 Hz; the view
+# process keeps a core busy for that long after each frame.
+SPIN_S = 0.02
 # Bytes of the block a view process returns its result's arrays through; a larger result goes
 # whole through the pipe.
 RESULT_BYTES = 8 << 20
 # Each array's place in that block is a multiple of this (aligned for any type).
 _ALIGN = 64
+# The message that asks a view process to stop polling.
+_REST = "rest"
 
 
 class ViewProcessError(RuntimeError):
@@ -111,6 +115,17 @@ class ViewProcess:
             value = pickle.loads(payload, buffers=[bytearray(self._arrays[a:a + n]) for a, n in spans])
         return value
 
+    def rest(self) -> None:
+        """Stop the view process polling for the next call until that call comes (when the caller
+        turns to other work, which the polling core would slow)."""
+        with self._lock:
+            if self._busy or not self._process.is_alive():
+                return
+            try:
+                self._requests.send(_REST)
+            except (OSError, EOFError):
+                pass
+
     def close(self) -> None:
         self._finalizer()
 
@@ -178,14 +193,20 @@ def _serve(requests, results, job: Callable, context: tuple, spin_s: float, arra
     arrays = attached.array(arrays_ref)
     try:
         results.send(("ready", None))
+        poll = True
         while True:
-            _spin(requests, spin_s)
+            if poll:
+                _spin(requests, spin_s)
             try:
                 message = requests.recv()
             except (EOFError, OSError):
                 return
             if message is None:
                 return
+            # A rest: no polling until the next call (the caller is busy with other work).
+            poll = message != _REST
+            if not poll:
+                continue
             ref, args = message
             try:
                 out = ("ok", job(*context, attached.array(ref), *args))

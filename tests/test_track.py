@@ -251,6 +251,21 @@ def test_bench_json_has_the_documented_fields(capsys):
     assert out["machine"]["cores"] >= 1
 
 
+def test_bench_feeds_tracked_frames_at_a_rate(capsys):
+    argv = ["bench", "--json", "--frames", "4", "--tracked", "6", "--resolutions", "960x640", "--rate", "40",
+            "--parallel", "none"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["per_resolution"]["960x640"]["tracked_rate_hz"] == 40
+    assert next(c for c in out["cases"] if c["method"] == "tracked")["frames"] == 6
+
+
+def test_bench_bad_rate_is_one_line(capsys):
+    assert main(["bench", "--rate", "-5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--rate" in err[0] and "-5" in err[0]
+
+
 def test_bench_bad_resolution_is_one_line(capsys):
     assert main(["bench", "--resolutions", "big"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -134,6 +134,21 @@ def test_a_result_of_many_arrays_arrives_whole_and_writable():
     got["float"][0, 0] = -1.0  # its own memory
 
 
+def test_a_resting_view_process_still_answers():
+    image = np.arange(48, dtype=np.uint8).reshape(6, 8)
+    proc = ViewProcess(checksum, (2.0,))
+    try:
+        proc.submit(image, 1.0)
+        first = proc.result()
+        proc.rest()
+        proc.rest()
+        proc.submit(image, 1.0)
+        assert proc.result() == first == checksum(2.0, image, 1.0)
+    finally:
+        proc.close()
+    assert not proc.alive
+
+
 def test_a_job_error_reaches_the_caller_and_the_process_goes_on():
     proc = ViewProcess(fails, ())
     try:
