@@ -41,7 +41,7 @@ from probe.locate import ImageResult, Rejected, SphereImage, locate_blobs, locat
 from probe.pose import (Candidate, PoseOptions, ProbePose, _apply, fit_rigid, pose_from_assignment, pose_from_views,
                         sphere_pair)
 from probe.render import cone_rims
-from probe.views import ViewProcess, ViewProcessError
+from probe.views import SPIN_S, ViewProcess, ViewProcessError
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +106,12 @@ class ProbeTracker:
         alternately, 5.4-7.0 ms median a tracked frame against 7.1-9.9 ms one after the other.
         A view process that cannot start or stops is replaced by this process, with a warning.
         `spherecmm bench --parallel` measures a machine.
+    poll_s : float
+        Seconds each view process polls for the next frame after a frame, and this process for
+        a view's result, before sleeping (default `probe.views.SPIN_S`, 20 ms: a camera's frame
+        interval down to 50 Hz). Polling spares the 0.2-0.5 ms a sleeping process took to wake
+        on the virtual machine measured, and keeps a core busy: at 60 Hz a view process used 84 %
+        of one. 0 never polls; `rest` stops the polling until the next frame.
 
     Use as a context manager, or call `close`, to stop the processes and threads. As with any
     spawned process, a script that tracks with processes guards its entry point
@@ -113,7 +119,7 @@ class ProbeTracker:
     """
 
     def __init__(self, rig: Rig, probe: ProbeGeometry, *, options: PoseOptions = PoseOptions(),
-                 min_radius_px: float = 8.0, parallel: Parallel = "processes") -> None:
+                 min_radius_px: float = 8.0, parallel: Parallel = "processes", poll_s: float = SPIN_S) -> None:
         if len(rig) < 2:
             raise ValueError(f"tracking needs a rig of 2 or more cameras, got {len(rig)}")
         if parallel not in ("processes", "threads", "none"):
@@ -135,7 +141,7 @@ class ProbeTracker:
             for k, cam in enumerate(rig.cameras[1:], start=1):
                 try:
                     self._processes[k] = ViewProcess(view_job, (cam, probe, self.min_radius_px),
-                                                     name=f"spherecmm-view-{cam.name}")
+                                                     name=f"spherecmm-view-{cam.name}", spin_s=poll_s)
                 except OSError as exc:
                     log.warning("could not start a view process (%s); camera %s is located in the main process",
                                 exc, cam.name)
