@@ -224,8 +224,8 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
                 if rate_hz > 0:
                     # The next frame arrives a period after the last one did, as from a camera.
                     due += 1.0 / rate_hz
-                    while time.perf_counter() < due:
-                        time.sleep(min(due - time.perf_counter(), 0.001))
+                    while (left := due - time.perf_counter()) > 0:
+                        time.sleep(min(left, 0.001))
                 t0 = time.perf_counter()
                 pose, info = tracker.track(images[k])
                 ms = 1e3 * (time.perf_counter() - t0)
