@@ -15,10 +15,10 @@ end in the same estimator (`probe.pose.pose_from_assignment`, which converges to
 the same optimum from any nearby start). For rigs of two cameras; with more, a
 tracked sphere uses its first two views and the search may pick another pair.
 
-The views run one after the other, or at once in processes (`probe.views`, on
-images passed through shared memory, `probe.shared`) or threads; on the 2-core
-machine measured (docs/realtime.md) one after the other was the fastest. The
-search's decimation buffers are reused from frame to frame.
+The views run at once in processes (`probe.views`, on images passed through
+shared memory, `probe.shared`; the fastest on the 2-core machine measured in
+docs/realtime.md), one after the other, or in threads. The search's decimation
+buffers are reused from frame to frame.
 """
 
 from __future__ import annotations
@@ -110,8 +110,8 @@ class ProbeTracker:
         Seconds each view process polls for the next frame after a frame, and this process for
         a view's result, before sleeping (default `probe.views.SPIN_S`, 20 ms: a camera's frame
         interval down to 50 Hz). Polling spares the 0.2-0.5 ms a sleeping process took to wake
-        on the virtual machine measured, and keeps a core busy: at 60 Hz a view process used 84 %
-        of one. 0 never polls; `rest` stops the polling until the next frame.
+        on the virtual machine measured, and keeps a core busy: fed at 60 Hz a view process used
+        99 % of one. 0 never polls; `rest` stops the polling until the next frame.
 
     Use as a context manager, or call `close`, to stop the processes and threads. As with any
     spawned process, a script that tracks with processes guards its entry point
@@ -167,8 +167,8 @@ class ProbeTracker:
 
     def rest(self) -> None:
         """Let the view processes stop polling for the next frame until it comes: a caller that
-        turns to other work for a while (longer than `probe.views.SPIN_S`) should say so, as a
-        polling core slows that work; the next frame then pays each process's wake-up."""
+        turns to other work for longer than ``poll_s`` should say so, as a polling core slows
+        that work; the next frame then pays each process's wake-up."""
         for proc in self._processes:
             if proc is not None:
                 proc.rest()
