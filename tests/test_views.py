@@ -24,7 +24,7 @@ from probe.pose import track_frame
 from probe.render import RenderSettings, render_rig
 from probe.shared import Attached, Staging, reference, shared_empty
 from probe.track import ProbeTracker
-from probe.views import ViewProcess, ViewProcessError
+from probe.views import RESULT_BYTES, ViewProcess, ViewProcessError
 
 PROBE = load_probe(REPO / "configs" / "probe.toml")
 RIG = make_rig()
@@ -41,6 +41,11 @@ def arrays_of(image: np.ndarray) -> dict:
     f = image.astype(np.float64)
     return {"float": f, "rows": f[::2], "transposed": f.T, "mask": image > 3, "empty": np.zeros((0, 2)),
             "ints": np.arange(5, dtype=np.int64), "scalar": np.float64(2.5), "nested": [(f[0], "text", None)]}
+
+
+def tiled(image: np.ndarray, times: int) -> np.ndarray:
+    """A view job whose answer is one large array."""
+    return np.tile(image.astype(np.float64), (times, 1))
 
 
 def fails(image: np.ndarray, message: str) -> None:
@@ -147,6 +152,20 @@ def test_a_resting_view_process_still_answers():
     finally:
         proc.close()
     assert not proc.alive
+
+
+def test_a_result_larger_than_the_shared_block_comes_through_the_pipe():
+    image = np.random.default_rng(4).integers(0, 255, (64, 64), dtype=np.uint8)
+    times = RESULT_BYTES // image.size // 8 + 2
+    proc = ViewProcess(tiled, ())
+    try:
+        for n in (times, 3, times):  # too large, small (through the block), too large again
+            proc.submit(image, n)
+            got = proc.result()
+            assert got.nbytes > RESULT_BYTES or n == 3
+            assert np.array_equal(got, tiled(image, n))
+    finally:
+        proc.close()
 
 
 def test_a_job_error_reaches_the_caller_and_the_process_goes_on():
