@@ -1,0 +1,108 @@
+"""How the tracker's ways of running the views compare, interleaved on the same frames.
+
+`spherecmm bench --parallel` times one way per run, and on an unsteady machine two
+runs can differ by more than two ways do. Here one tracker per way runs in the same
+process, in turns of ten frames round the same lap, so that a change of the machine's
+speed falls on all of them alike (the first two frames of each turn are not timed:
+they pay for the caches the other trackers emptied). Each tracker's view processes
+rest while the others run. Prints the median, 90th and 99th percentile of the tracked
+frames per way, and checks that every way gave the same tips.
+
+    .venv/bin/python bench/view_modes.py [--modes processes,none] [--turns 24] [--size 4872x3248] [--rate HZ]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from calibration.probe_file import load_probe  # noqa: E402
+from calibration.rig import load_rig  # noqa: E402
+from measure.cmd_bench import _render, scaled_rig  # noqa: E402
+from measure.simulate import path_poses  # noqa: E402
+from probe.shared import shared_empty  # noqa: E402
+from probe.track import ProbeTracker  # noqa: E402
+
+FRAMES = 40
+TURN = 10
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--modes", default="processes,none", help="ways to compare: processes, none, threads")
+    ap.add_argument("--turns", type=int, default=24, help="turns of ten frames per way (default 24)")
+    ap.add_argument("--size", default="4872x3248", help="stereo image size WxH (default 4872x3248)")
+    ap.add_argument("--rate", type=float, default=0.0, help="feed frames at this rate, Hz (default: back to back)")
+    args = ap.parse_args()
+    modes = args.modes.split(",")
+    for mode in modes:
+        if mode not in ("processes", "none", "threads"):
+            print(f"view_modes: unknown mode {mode!r} in --modes", file=sys.stderr)
+            return 2
+    try:
+        width, height = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        print(f"view_modes: --size must be WIDTHxHEIGHT, got {args.size!r}", file=sys.stderr)
+        return 2
+    rig = scaled_rig(load_rig(ROOT / "configs" / "rig.toml"), width, height)
+    probe = load_probe(ROOT / "configs" / "probe.toml")
+    poses = path_poses(FRAMES, rig, probe)
+    print(f"rendering {FRAMES} stereo frames at {width}x{height}", flush=True)
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        rendered = list(pool.map(_render, [(rig, probe, p, 100003 + k) for k, p in enumerate(poses)]))
+    frames = shared_empty((FRAMES, len(rig), height, width), rendered[0][0].dtype)
+    for k, views in enumerate(rendered):
+        for v, image in enumerate(views):
+            frames[k, v] = image
+    del rendered
+    trackers = {mode: ProbeTracker(rig, probe, parallel=mode) for mode in modes}
+    times = {mode: [] for mode in modes}
+    tips = {mode: {} for mode in modes}
+    try:
+        for tracker in trackers.values():
+            for k in range(3):
+                tracker.track(list(frames[k]))
+            tracker.rest()
+        for turn in range(args.turns):
+            for mode, tracker in trackers.items():
+                due = time.perf_counter()
+                for i in range(TURN):
+                    k = (turn * TURN + i) % FRAMES
+                    if args.rate > 0:
+                        due += 1.0 / args.rate
+                        while (left := due - time.perf_counter()) > 0:
+                            time.sleep(min(left, 0.001))
+                    pose, info = tracker.track(list(frames[k]))
+                    if i >= 2 and info.mode == "tracked":
+                        times[mode].append(info.total_ms)
+                    if pose:
+                        tips[mode].setdefault(k, pose.tip_world_mm)
+                tracker.rest()
+            if (turn + 1) % 6 == 0:
+                print(f"  turn {turn + 1} of {args.turns}", flush=True)
+    finally:
+        for tracker in trackers.values():
+            tracker.close()
+    print(f"{width}x{height}, {args.turns} turns of {TURN} frames"
+          + (f" fed at {args.rate:g} Hz" if args.rate > 0 else " back to back") + ", tracked frames:")
+    for mode in modes:
+        ms = np.array(times[mode])
+        print(f"  {mode:10s} median {np.median(ms):6.2f} ms   p90 {np.percentile(ms, 90):6.2f}   "
+              f"p99 {np.percentile(ms, 99):6.2f}   ({len(ms)} frames)")
+    first = tips[modes[0]]
+    worst = max((float(np.linalg.norm(tips[m][k] - first[k])) for m in modes[1:] for k in first if k in tips[m]),
+                default=0.0)
+    print(f"tips of every way equal to {worst:.1e} mm")
+    return 0 if worst == 0.0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
