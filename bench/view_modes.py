@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +25,8 @@ sys.path.insert(0, str(ROOT))
 
 from calibration.probe_file import load_probe  # noqa: E402
 from calibration.rig import load_rig  # noqa: E402
-from measure.cmd_bench import _render, scaled_rig  # noqa: E402
+from measure.cmd_bench import render_held, scaled_rig, wait_for_frame  # noqa: E402
 from measure.simulate import path_poses  # noqa: E402
-from probe.shared import shared_empty  # noqa: E402
 from probe.track import ProbeTracker  # noqa: E402
 
 FRAMES = 40
@@ -56,13 +54,7 @@ def main() -> int:
     probe = load_probe(ROOT / "configs" / "probe.toml")
     poses = path_poses(FRAMES, rig, probe)
     print(f"rendering {FRAMES} stereo frames at {width}x{height}", flush=True)
-    with ProcessPoolExecutor(max_workers=2) as pool:
-        rendered = list(pool.map(_render, [(rig, probe, p, 100003 + k) for k, p in enumerate(poses)]))
-    frames = shared_empty((FRAMES, len(rig), height, width), rendered[0][0].dtype)
-    for k, views in enumerate(rendered):
-        for v, image in enumerate(views):
-            frames[k, v] = image
-    del rendered
+    frames = render_held(rig, probe, poses, 1, need_shared=True)
     trackers = {mode: ProbeTracker(rig, probe, parallel=mode) for mode in modes}
     times = {mode: [] for mode in modes}
     tips = {mode: {} for mode in modes}
@@ -76,10 +68,7 @@ def main() -> int:
                 due = time.perf_counter()
                 for i in range(TURN):
                     k = (turn * TURN + i) % FRAMES
-                    if args.rate > 0:
-                        due += 1.0 / args.rate
-                        while (left := due - time.perf_counter()) > 0:
-                            time.sleep(min(left, 0.001))
+                    due = wait_for_frame(due, args.rate)
                     pose, info = tracker.track(list(frames[k]))
                     if i >= 2 and info.mode == "tracked":
                         times[mode].append(info.total_ms)

@@ -171,20 +171,7 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
     poses = path_poses(frames, rig, probe)
     truth = poses[:, :3, :3] @ probe.tip_probe_mm + poses[:, :3, 3]
     say(f"{size[0]}x{size[1]}: rendering {frames} stereo frames")
-    with ProcessPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
-        rendered = list(pool.map(_render, [(rig, probe, p, seed * 100003 + k) for k, p in enumerate(poses)]))
-    # Held in shared memory whatever the mode, as a frame source feeding view processes would hold
-    # them: every method then reads the same memory.
-    try:
-        held = shared_empty((frames, len(rig)) + rendered[0][0].shape, rendered[0][0].dtype)
-    except OSError as exc:
-        if parallel == "processes":
-            raise UserError(f"--parallel processes: no shared memory for the frames: {exc}") from None
-        held = np.empty((frames, len(rig)) + rendered[0][0].shape, rendered[0][0].dtype)
-    for k, views in enumerate(rendered):
-        for v, image in enumerate(views):
-            held[k, v] = image
-    del rendered
+    held = render_held(rig, probe, poses, seed, need_shared=parallel == "processes")
     images = [list(held[k]) for k in range(frames)]
     ok, png = cv2.imencode(".png", images[0][0])
     decode = []
@@ -221,11 +208,7 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
             for n in range(count + 1):
                 k = (WARMUP_FRAMES + step) % frames
                 step += 1
-                if rate_hz > 0:
-                    # The next frame arrives a period after the last one did, as from a camera.
-                    due += 1.0 / rate_hz
-                    while (left := due - time.perf_counter()) > 0:
-                        time.sleep(min(left, 0.001))
+                due = wait_for_frame(due, rate_hz)
                 t0 = time.perf_counter()
                 pose, info = tracker.track(images[k])
                 ms = 1e3 * (time.perf_counter() - t0)
@@ -276,6 +259,36 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
     extra["speedup_tracked_vs_baseline"] = cases[2]["median_ms"] / cases[1]["median_ms"]
     extra["tip_error_ratio_baseline_vs_tracked"] = cases[2]["tip_rms_mm"] / cases[1]["tip_rms_mm"]
     return cases, extra, images
+
+
+def render_held(rig: Rig, probe: ProbeGeometry, poses: np.ndarray, seed: int, *, need_shared: bool) -> np.ndarray:
+    """The probe rendered at each pose (in two processes), held as (frames, cameras, H, W) in shared
+    memory, as a frame source feeding view processes would hold them, so that every method reads
+    the same memory; in private memory when there is no shared memory and ``need_shared`` is false."""
+    with ProcessPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
+        rendered = list(pool.map(_render, [(rig, probe, p, seed * 100003 + k) for k, p in enumerate(poses)]))
+    shape = (len(rendered), len(rig)) + rendered[0][0].shape
+    try:
+        held = shared_empty(shape, rendered[0][0].dtype)
+    except OSError as exc:
+        if need_shared:
+            raise UserError(f"--parallel processes: no shared memory for the frames: {exc}") from None
+        held = np.empty(shape, rendered[0][0].dtype)
+    for k, views in enumerate(rendered):
+        for v, image in enumerate(views):
+            held[k, v] = image
+    return held
+
+
+def wait_for_frame(due: float, rate_hz: float) -> float:
+    """With a rate, sleep until the next frame is due, a period after ``due`` (``time.perf_counter``),
+    as frames come from a camera; returns when the frame after it is due from."""
+    if rate_hz <= 0:
+        return due
+    due += 1.0 / rate_hz
+    while (left := due - time.perf_counter()) > 0:
+        time.sleep(min(left, 0.001))
+    return due
 
 
 def _tracker(rig: Rig, probe: ProbeGeometry, parallel: str) -> ProbeTracker:

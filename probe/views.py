@@ -60,8 +60,8 @@ class ViewProcess:
         ctx = multiprocessing.get_context("spawn")
         requests, self._requests = ctx.Pipe(duplex=False)
         self._results, results = ctx.Pipe(duplex=False)
-        # A view's result (a few hundred kB) then fits in the pipe: the worker need not wait for
-        # this process to read it.
+        # A result sent whole through the pipe (a search's, or one too large for the shared block)
+        # then mostly fits in it: the worker need not wait for this process to read it.
         for conn in (requests, results):
             _widen(conn)
         self._spin_s = float(spin_s)
