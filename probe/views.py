@@ -6,14 +6,17 @@ interpreter's lock in turns between those calls and give no speed-up, separate
 processes do. The images stay where they are: a `ViewProcess` is sent a
 reference into shared memory (`probe.shared`) and returns the view's result,
 whose arrays (60 of them for five spheres, about 300 kB) come back through a
-shared block of their own and only the rest through the pipe (pickle protocol 5's
-out-of-band buffers).
+shared block of their own, gathered into one flat array per dtype (`_packed`),
+and only the rest through the pipe.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
+import functools
 import logging
+import math
 import multiprocessing
 import pickle
 import threading
@@ -109,10 +112,13 @@ class ViewProcess:
             status, value = self._receive()
         if status == "error":
             raise value
-        if status == "ok-arrays":
-            payload, spans = value
+        if status == "ok-packed":
+            tree, layout, spans = value
             # Copied out: the block is written again by the next call.
-            value = pickle.loads(payload, buffers=[bytearray(self._arrays[a:a + n]) for a, n in spans])
+            data = bytearray(self._arrays[:spans[-1][1] + spans[-1][2] * np.dtype(spans[-1][0]).itemsize]) \
+                if spans else bytearray()
+            flats = [np.frombuffer(data, dtype, count, at) for dtype, at, count in spans]
+            value = _unpacked(tree, layout, flats)
         return value
 
     def rest(self) -> None:
@@ -182,9 +188,8 @@ def _spin(conn, seconds: float) -> None:
 
 
 def _serve(requests, results, job: Callable, context: tuple, spin_s: float, arrays_ref) -> None:
-    """The worker's loop: map each image, run the job, send back ("ok-arrays", (pickle, spans)) with
-    the result's arrays in the shared block at ``spans`` (offset, bytes), ("ok", result) when they do
-    not fit, or ("error", exc)."""
+    """The worker's loop: map each image, run the job, send back its result (`_through`: its arrays
+    through the shared block when they fit) or ("error", exc)."""
     import cv2
 
     # One core per view: OpenCV's own threads would only compete with the other views.
@@ -223,17 +228,139 @@ def _serve(requests, results, job: Callable, context: tuple, spin_s: float, arra
         attached.close()
 
 
-def _through(arrays: np.ndarray, result: Any) -> tuple[str, Any]:
-    """The message for a result: its pickle with its arrays' bytes written into ``arrays``, or the
-    result itself when they do not fit."""
-    buffers: list[pickle.PickleBuffer] = []
-    payload = pickle.dumps(result, protocol=5, buffer_callback=buffers.append)
+def _through(block: np.ndarray, result: Any) -> tuple[str, Any]:
+    """The message for a result: ("ok-packed", (tree, layout, spans)) with its arrays gathered into
+    ``block`` (`_packed`), or ("ok", result) when they do not fit."""
+    packed = _packed(result, block)
+    return ("ok", result) if packed is None else ("ok-packed", packed)
+
+
+# A result's tree, packed. Its dataclasses, dicts, lists and tuples (those holding more than plain
+# scalars) are nodes ``(_OBJECT, class, field names, kinds, values)``, ``(_DICT, keys, kinds,
+# values)``, ``(_LIST, kinds, values)`` and ``(_TUPLE, kinds, values)``; each kind says what stands
+# for the next item: an array (its slot in the layout, no value), a node, a node met before (its
+# index in the order met) or the value itself, which pickle pickles as it would.
+_OBJECT, _DICT, _LIST, _TUPLE = range(4)
+_VALUE, _ARRAY, _NODE, _SEEN = "v", "a", "n", "s"
+# The arrays gathered: booleans and numbers (not objects, records or dates).
+_FLAT_KINDS = frozenset("biufc")
+_SCALARS = frozenset({int, float, bool, complex, str, bytes, type(None)})
+
+
+@functools.lru_cache(maxsize=None)
+def _packable(cls: type) -> bool:
+    """Whether instances of ``cls`` may be rebuilt from their ``__dict__`` alone, as pickle rebuilds
+    a dataclass that does not reduce itself."""
+    return (dataclasses.is_dataclass(cls) and not hasattr(cls, "__slots__")
+            and cls.__reduce_ex__ is object.__reduce_ex__ and cls.__reduce__ is object.__reduce__
+            and getattr(cls, "__setstate__", None) is None)
+
+
+def _packed(result: Any, block: np.ndarray) -> tuple | None:
+    """``result`` as (tree, layout, spans), the arrays in its dataclasses and containers written into
+    ``block`` (uint8) one dtype after another, each dtype's span ``(dtype, offset in bytes,
+    count)``; None when they do not fit. Pickled one by one, the sixty arrays of a view's five
+    spheres took longer than all the rest of the result."""
+    arrays: list[np.ndarray] = []
+    # The ids of the nodes met, and the nodes (alive meanwhile, so that no id is reused).
+    tree = _pack((result,), arrays, {}, [])
+    groups: dict[str, list] = {}
+    layout = []
+    for a in arrays:
+        group = groups.setdefault(a.dtype.str, [len(groups), [], 0])
+        layout.append((group[0], group[2], a.shape))
+        group[1].append(a.reshape(-1))
+        group[2] += a.size
     spans, at = [], 0
-    for buffer in buffers:
-        raw = buffer.raw()
-        if at + raw.nbytes > arrays.size:
-            return "ok", result
-        arrays[at:at + raw.nbytes] = np.frombuffer(raw, np.uint8)
-        spans.append((at, raw.nbytes))
-        at += -(-raw.nbytes // _ALIGN) * _ALIGN
-    return "ok-arrays", (payload, spans)
+    for dtype, (_, parts, count) in groups.items():
+        at = -(-at // _ALIGN) * _ALIGN
+        size = count * np.dtype(dtype).itemsize
+        if at + size > block.nbytes:
+            return None
+        # Each dtype's arrays one after the other, written where the caller reads them: one copy.
+        np.concatenate(parts, out=block[at:at + size].view(dtype))
+        spans.append((dtype, at, count))
+        at += size
+    return tree, tuple(layout), tuple(spans)
+
+
+def _pack(items, arrays: list, seen: dict[int, int], met: list) -> tuple[str, tuple]:
+    """The kinds and values standing for ``items`` (see above); their arrays are appended to
+    ``arrays``."""
+    kinds, values = [], []
+    for v in items:
+        t = type(v)
+        if t in _SCALARS:
+            kinds.append(_VALUE)
+            values.append(v)
+        elif t is np.ndarray and v.dtype.kind in _FLAT_KINDS and v.flags.c_contiguous:
+            kinds.append(_ARRAY)
+            arrays.append(v)
+        elif t is tuple:
+            if all(type(x) in _SCALARS for x in v):
+                kinds.append(_VALUE)
+                values.append(v)
+            else:
+                kinds.append(_NODE)
+                values.append((_TUPLE, *_pack(v, arrays, seen, met)))
+        elif t is dict or t is list or _packable(t):
+            at = seen.get(id(v))
+            if at is not None:
+                kinds.append(_SEEN)
+                values.append(at)
+                continue
+            seen[id(v)] = len(met)
+            met.append(v)
+            kinds.append(_NODE)
+            if t is dict:
+                values.append((_DICT, tuple(v), *_pack(v.values(), arrays, seen, met)))
+            elif t is list:
+                values.append((_LIST, *_pack(v, arrays, seen, met)))
+            else:
+                state = v.__dict__
+                values.append((_OBJECT, t, tuple(state), *_pack(state.values(), arrays, seen, met)))
+        else:
+            kinds.append(_VALUE)
+            values.append(v)
+    return "".join(kinds), tuple(values)
+
+
+def _unpacked(tree: tuple, layout: tuple, flats: list[np.ndarray]) -> Any:
+    """The result `_packed` packed, from its tree, layout and the flat array of each span; its arrays
+    are views of those."""
+    views = iter([flats[g][at:at + math.prod(shape)].reshape(shape) for g, at, shape in layout])
+    return _unpack(*tree, views, [])[0]
+
+
+def _unpack(kinds: str, values: tuple, views, met: list) -> list:
+    """The items that ``kinds`` and ``values`` stand for; ``met`` gathers the nodes in the order met."""
+    out, i = [], 0
+    for kind in kinds:
+        if kind == _ARRAY:
+            out.append(next(views))
+            continue
+        v = values[i]
+        i += 1
+        if kind == _SEEN:
+            v = met[v]
+        elif kind == _NODE:
+            what = v[0]
+            if what == _TUPLE:
+                v = tuple(_unpack(v[1], v[2], views, met))
+            elif what == _LIST:
+                obj: Any = []
+                met.append(obj)
+                obj.extend(_unpack(v[1], v[2], views, met))
+                v = obj
+            elif what == _DICT:
+                obj = {}
+                met.append(obj)
+                obj.update(zip(v[1], _unpack(v[2], v[3], views, met)))
+                v = obj
+            else:
+                obj = object.__new__(v[1])
+                met.append(obj)
+                obj.__dict__.update(zip(v[2], _unpack(v[3], v[4], views, met)))
+                v = obj
+        out.append(v)
+    return out

@@ -7,6 +7,7 @@ Real processes (spawned as the tracker spawns them) and real POSIX shared memory
 from __future__ import annotations
 
 import gc
+from dataclasses import dataclass
 import logging
 import multiprocessing
 import multiprocessing.spawn
@@ -41,6 +42,28 @@ def arrays_of(image: np.ndarray) -> dict:
     f = image.astype(np.float64)
     return {"float": f, "rows": f[::2], "transposed": f.T, "mask": image > 3, "empty": np.zeros((0, 2)),
             "ints": np.arange(5, dtype=np.int64), "scalar": np.float64(2.5), "nested": [(f[0], "text", None)]}
+
+
+@dataclass(frozen=True, eq=False)
+class Part:
+    values: np.ndarray
+    label: str
+
+
+@dataclass(frozen=True, eq=False)
+class Whole:
+    first: Part
+    second: Part
+    parts: list
+    by_name: dict
+
+
+def shared_parts(image: np.ndarray) -> Whole:
+    """A view job whose answer holds one object twice, and a list that holds itself."""
+    part = Part(image.astype(np.float64), "rim")
+    parts: list = [part, Part(np.flatnonzero(image > 3), "bright")]
+    parts.append(parts)
+    return Whole(part, part, parts, {"rim": part, "box": (1, 2, 3, 4), "ids": (part, 7)})
 
 
 def tiled(image: np.ndarray, times: int) -> np.ndarray:
@@ -137,6 +160,24 @@ def test_a_result_of_many_arrays_arrives_whole_and_writable():
     assert got["scalar"] == 2.5 and type(got["scalar"]) is np.float64
     assert np.array_equal(got["nested"][0][0], image[0]) and got["nested"][0][1:] == ("text", None)
     got["float"][0, 0] = -1.0  # its own memory
+
+
+def test_a_result_keeps_its_shared_objects_and_cycles():
+    image = np.random.default_rng(3).integers(0, 9, (12, 17), dtype=np.uint8)
+    proc = ViewProcess(shared_parts, ())
+    try:
+        proc.submit(image)
+        got = proc.result()
+    finally:
+        proc.close()
+    assert type(got) is Whole and type(got.first) is Part
+    assert got.first is got.second is got.parts[0] is got.by_name["rim"] is got.by_name["ids"][0]
+    assert got.parts[2] is got.parts
+    assert np.array_equal(got.first.values, image.astype(np.float64)) and got.first.label == "rim"
+    assert np.array_equal(got.parts[1].values, np.flatnonzero(image > 3)) and got.parts[1].values.dtype == np.int64
+    assert got.by_name["box"] == (1, 2, 3, 4) and got.by_name["ids"][1] == 7
+    got.first.values[0, 0] = -1.0  # writable, and its own memory
+    assert got.parts[1].values[0] == np.flatnonzero(image > 3)[0]
 
 
 def test_a_resting_view_process_still_answers():
