@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import logging
 from dataclasses import dataclass
 from typing import Sequence
@@ -96,9 +97,12 @@ def locate_blobs(camera: Camera, image: np.ndarray, blobs: Sequence[Blob], *, me
     """`locate_blob` on each of several blobs of one image (the rim points of all un-distorted at
     once); ``seeds`` holds one predicted cone or None per blob."""
     edges = [rim_edges(image, blob) for blob in blobs]
-    counts = [len(e) for e in edges]
-    rays = np.split(rays_through(camera, np.concatenate([e.points_px for e in edges])), np.cumsum(counts)[:-1]) \
-        if sum(counts) else [np.zeros((0, 3)) for _ in blobs]
+    ends = list(itertools.accumulate(len(e) for e in edges))
+    if ends and ends[-1]:
+        every = rays_through(camera, np.concatenate([e.points_px for e in edges]) if len(edges) > 1 else edges[0].points_px)
+        rays = [every[a:b] for a, b in zip([0] + ends[:-1], ends)]
+    else:
+        rays = [np.zeros((0, 3)) for _ in blobs]
     seeds = seeds if seeds is not None else [None] * len(blobs)
     return [_fit_blob(camera, blob, e, r, method=method, min_radius_px=min_radius_px, max_radius_px=max_radius_px,
                       rng=rng, seed=seed) for blob, e, r, seed in zip(blobs, edges, rays, seeds)]
@@ -111,8 +115,8 @@ def _fit_blob(camera: Camera, blob: Blob, edges: EdgePoints, rays: np.ndarray, *
     where = (float(blob.centre_px[0]), float(blob.centre_px[1]))
     if len(edges) == 0:
         return Rejected(where, "no edge points on the rim")
-    finite = np.all(np.isfinite(rays), axis=1)
-    if not finite.all():
+    if not np.isfinite(rays).all():
+        finite = np.isfinite(rays).all(axis=1)
         edges, rays = edges.subset(finite), rays[finite]
     fit = fit_centre(camera, rays, method=method, rng=rng, seed=seed)
     if not fit:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -293,7 +294,7 @@ class ProbeTracker:
         """The pose expected in this frame: the last one moved on by the last frame-to-frame motion."""
         if self._previous is None:
             return self._last
-        motion = self._last @ np.linalg.inv(self._previous)
+        motion = self._last @ _rigid_inverse(self._previous)
         return motion @ self._last
 
     def _pose(self, views: Sequence[_ViewResult]) -> tuple[ProbePose | None, str]:
@@ -376,7 +377,7 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
     t0 = time.perf_counter()
     radii = 0.5 * probe.sphere_diameters_mm
     centres_cam = camera.to_cam(_apply(predicted, probe.sphere_centres_probe_mm))
-    dist = np.linalg.norm(centres_cam, axis=1)
+    dist = np.sqrt((centres_cam * centres_cam).sum(axis=1))
     ahead = centres_cam[:, 2] > 1.5 * radii
     # Predicted silhouettes: the images of rays around each predicted tangent cone.
     axes = centres_cam / dist[:, None]
@@ -451,12 +452,22 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
     return _ViewResult(found, frozenset(missing), tuple(shared), 1e3 * (time.perf_counter() - t0))
 
 
+def _rigid_inverse(a_from_b: np.ndarray) -> np.ndarray:
+    """``b_from_a`` of a rigid 4x4 transform (a tenth of the time of np.linalg.inv)."""
+    out = np.eye(4)
+    rot_t = a_from_b[:3, :3].T
+    out[:3, :3] = rot_t
+    out[:3, 3] = -rot_t @ a_from_b[:3, 3]
+    return out
+
+
 def _holding(groups: dict, point_px: np.ndarray, polarity: str) -> Blob | None:
     """The blob already found whose silhouette holds a predicted centre (two spheres overlapping in
     the image: the second would settle on the same silhouette), or None."""
-    if not np.all(np.isfinite(point_px)):
+    x, y = float(point_px[0]), float(point_px[1])
+    if not (math.isfinite(x) and math.isfinite(y)):
         return None
-    u, v = int(round(float(point_px[0]))), int(round(float(point_px[1])))
+    u, v = int(round(x)), int(round(y))
     for blob, _ in groups.values():
         c0, r0, c1, r1 = blob.box
         if blob.polarity == polarity and c0 <= u < c1 and r0 <= v < r1 and blob.mask[v - r0, u - c0]:
