@@ -37,6 +37,7 @@ Image and Vision Computing 31 (2013) 72-90, doi:10.1016/j.imavis.2012.10.005.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -738,10 +739,16 @@ def _union(lo, hi, n):
 def _running_median(values, half):
     """Median of the ``2 half + 1`` values round each one, wrapping round (``n >= 2 half + 1``).
 
-    The window is a set of bits over the values' ranks, one word of 64 per ``counts`` entry: each
+    Counted in bins where the values allow (`_running_median_counted`); otherwise the window is a
+    set of bits over the values' ranks, one word of 64 per ``counts`` entry: each
     step clears one bit and sets one, and the median is the ``half``-th set bit, found without
     data-dependent branches (these, on noisy values, cost more than the arithmetic)."""
     n = values.size
+    med = np.empty(n)
+    # The levels are sums of whole pixel values over ten: counted in bins, the median moves a bin
+    # or two a step, several times faster than the ranks' bits below.
+    if _running_median_counted(values, half, 0.1, med):
+        return med
     order = _argsort_stable(values)
     rank = np.empty(n, np.int64)
     for i in range(n):
@@ -753,7 +760,6 @@ def _running_median(values, half):
         r = rank[t % n]
         bits[r >> 6] |= one << (np.uint64(r) & low)
         counts[r >> 6] += 1
-    med = np.empty(n)
     med[0] = values[order[_kth_set_bit(bits, counts, half)]]
     leaving, coming = n - half, half + 1  # (i - 1 - half) % n and (i + half) % n for i = 1
     for i in range(1, n):
@@ -767,6 +773,72 @@ def _running_median(values, half):
         coming = coming + 1 if coming + 1 < n else 0
         med[i] = values[order[_kth_set_bit(bits, counts, half)]]
     return med
+
+
+# The most bins `_running_median_counted` keeps (a rim's levels span a few dozen).
+_MAX_MEDIAN_BINS = 4096
+
+
+@numba.njit(cache=True, nogil=True)
+def _running_median_counted(values, half, quantum, med):
+    """`_running_median` into ``med`` when every value is a whole multiple of ``quantum`` (the
+    same value for the same multiple) and they span at most `_MAX_MEDIAN_BINS` multiples;
+    returns whether they did. Each window's median is the bin its ``half``-th value falls in,
+    found by moving from the last one."""
+    n = values.size
+    keys = np.empty(n, np.int64)
+    lo, hi = 0, 0
+    for i in range(n):
+        x = values[i] / quantum
+        if not abs(x) < 1e15:
+            return False
+        k = int(math.floor(x + 0.5))
+        keys[i] = k
+        if i == 0 or k < lo:
+            lo = k
+        if i == 0 or k > hi:
+            hi = k
+    span = hi - lo + 1
+    if span > _MAX_MEDIAN_BINS:
+        return False
+    value_of = np.empty(span)
+    filled = np.zeros(span, np.bool_)
+    for i in range(n):
+        b = keys[i] - lo
+        keys[i] = b
+        if filled[b]:
+            if value_of[b] != values[i]:
+                return False
+        else:
+            value_of[b] = values[i]
+            filled[b] = True
+    counts = np.zeros(span, np.int64)
+    for t in range(-half, half + 1):
+        counts[keys[t % n]] += 1
+    # ``at`` is the median's bin, ``below`` the count of the window's values in bins under it.
+    at, below = 0, 0
+    while below + counts[at] <= half:
+        below += counts[at]
+        at += 1
+    med[0] = value_of[at]
+    leaving, coming = n - half, half + 1  # (i - 1 - half) % n and (i + half) % n for i = 1
+    for i in range(1, n):
+        b = keys[leaving]
+        counts[b] -= 1
+        below -= b < at
+        b = keys[coming]
+        counts[b] += 1
+        below += b < at
+        while below > half:
+            at -= 1
+            below -= counts[at]
+        while below + counts[at] <= half:
+            below += counts[at]
+            at += 1
+        leaving = leaving + 1 if leaving + 1 < n else 0
+        coming = coming + 1 if coming + 1 < n else 0
+        med[i] = value_of[at]
+    return True
 
 
 @numba.njit(cache=True, nogil=True)

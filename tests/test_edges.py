@@ -10,7 +10,8 @@ from scipy.ndimage import map_coordinates, median_filter
 from conftest import arc_cutting_polygon, rim_distance_px, true_cone
 from probe.detect import Blob, find_blobs
 from probe.edges import (_BAND_HALF, _BAND_KERNEL, _BAND_ROW_HALF, _argsort_stable, _band_spans, _mask_bbox,
-                         _mask_runs, _median, _pseudo_angle, _smooth_along, _window_half, rim_edges)
+                         _mask_runs, _median, _pseudo_angle, _running_median_counted, _smooth_along, _window_half,
+                         rim_edges)
 from probe.render import Occluder, RenderSettings, Sphere, render_view
 
 # Blur-free partial-area edges are exact up to the 16 x 16 supersampled coverage.
@@ -361,8 +362,11 @@ def test_band_is_dilation_minus_erosion():
 
 def test_running_median_and_selection():
     rng = np.random.default_rng(2)
+    # Levels as the rim kernel makes them (sums of ten pixels over ten: counted in bins), the same
+    # over a range too wide to count, and values of no common step (ranked instead).
     for values in (rng.normal(size=400), np.round(rng.normal(216.8, 0.1, 300), 1), rng.integers(0, 3, 97) * 1.0,
-                   rng.normal(size=31)):
+                   rng.normal(size=31), 0.1 * rng.integers(2500, 2560, 421).astype(float),
+                   0.1 * rng.integers(0, 10**6, 200).astype(float), 0.1 * np.repeat([3000.0, 12.0], 40)):
         med = median_filter(values, size=31, mode="wrap")
         resid = np.abs(values - med)
         expected = np.where(resid < 4 * (1.4826 * np.median(resid) + 1e-9), med, values)
@@ -371,6 +375,11 @@ def test_running_median_and_selection():
         assert _median(values[:-1]) == np.median(values[:-1])
     short = rng.normal(size=30)
     assert np.array_equal(_smooth_along(short, 15), short)
+    # Which values are counted in bins and which are ranked.
+    out = np.empty(421)
+    assert _running_median_counted(0.1 * rng.integers(2500, 2560, 421).astype(float), 15, 0.1, out)
+    assert not _running_median_counted(rng.normal(size=421), 15, 0.1, out)
+    assert not _running_median_counted(0.1 * rng.integers(0, 10**6, 421).astype(float), 15, 0.1, out)
 
 
 def test_stable_order_round_the_centre():
