@@ -33,6 +33,7 @@ Laser & Optoelectronics Progress 56(2) (2019) 021501, doi:10.3788/LOP56.021501.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -289,17 +290,22 @@ def ellipse_centre(conic: np.ndarray) -> np.ndarray:
     return np.linalg.solve(np.array([[2 * a, b], [b, 2 * c]]), np.array([-d, -e]))
 
 
-def ellipse_centre_px(camera: Camera, rays: np.ndarray) -> np.ndarray | None:
+def ellipse_centre_px(camera: Camera, rays: np.ndarray, *, keep: np.ndarray | None = None) -> np.ndarray | None:
     """The traditional estimate: centre of the ellipse through the un-distorted rim, distorted pixels.
 
+    ``keep`` (N,) of bool, optional: fit only these rays (as ``rays[keep]``, without the copy).
     The fit runs as a compiled kernel (`_k_ellipse_centre`); the few cases its closed-form
     eigen-solution leaves open (nearly repeated eigenvalues, an ambiguous ellipse condition, a
     singular system) go through `fit_ellipse` instead.
     """
     rays = np.ascontiguousarray(rays, dtype=np.float64)
-    status, xy = _k_ellipse_centre(rays, camera.fx, camera.fy, camera.cx, camera.cy)
+    if keep is None:
+        keep = np.ones(len(rays), dtype=np.bool_)
+    elif keep.shape != (len(rays),) or keep.dtype != np.bool_:
+        raise ValueError(f"keep must be a bool array of shape ({len(rays)},), got {keep.dtype} {keep.shape}")
+    status, xy = _k_ellipse_centre(rays, keep, camera.fx, camera.fy, camera.cx, camera.cy)
     if status == _FALLBACK:
-        return _ellipse_centre_px_numpy(camera, rays)
+        return _ellipse_centre_px_numpy(camera, rays[keep])
     if status != _OK:
         return None
     return camera.normalised_to_pixels(xy)[0]
@@ -338,21 +344,28 @@ def _k_cubic_roots(c2, c1, c0):
 
 
 @numba.njit(cache=True, nogil=True)
-def _k_ellipse_centre(rays, fx, fy, cx, cy):
-    """`ellipse_centre_px` up to the distortion: the un-distorted normalised xy (2,) of the ellipse's
-    centre; status `_OK`, `_NO_ELLIPSE` (where `fit_ellipse` returns None) or `_FALLBACK`
-    (a case the closed-form eigen-solution does not settle: the caller runs the numpy path)."""
-    n = rays.shape[0]
+def _k_ellipse_centre(rays, keep, fx, fy, cx, cy):
+    """`ellipse_centre_px` up to the distortion, on the rays ``keep`` marks: the un-distorted
+    normalised xy (2,) of the ellipse's centre; status `_OK`, `_NO_ELLIPSE` (where `fit_ellipse`
+    returns None) or `_FALLBACK` (a case the closed-form eigen-solution does not settle: the caller
+    runs the numpy path)."""
+    n = 0
+    for i in range(rays.shape[0]):
+        n += keep[i]
     out = np.full(2, np.nan)
     pts = np.empty((n, 2))
     mx = my = 0.0
-    for i in range(n):
+    k = 0
+    for i in range(rays.shape[0]):
+        if not keep[i]:
+            continue
         if rays[i, 2] == 0.0:
             return _FALLBACK, out
-        pts[i, 0] = fx * (rays[i, 0] / rays[i, 2]) + cx
-        pts[i, 1] = fy * (rays[i, 1] / rays[i, 2]) + cy
-        mx += pts[i, 0]
-        my += pts[i, 1]
+        pts[k, 0] = fx * (rays[i, 0] / rays[i, 2]) + cx
+        pts[k, 1] = fy * (rays[i, 1] / rays[i, 2]) + cy
+        mx += pts[k, 0]
+        my += pts[k, 1]
+        k += 1
     if n == 0:
         return _NO_ELLIPSE, out
     mx /= n
@@ -1136,8 +1149,8 @@ def _fit_cone_robust(camera: Camera, rays: np.ndarray, rng: np.random.Generator 
     out = _k_fit_cone_robust(rays, f, checks, seed_axis, seed_half, use_seed, False, _NO_SAMPLES,
                              inlier_floor_px, outlier_px)
     if out[0] == _NEED_RANSAC:
-        rng = rng if rng is not None else np.random.default_rng(0)
-        samples = rng.integers(0, n, size=(ransac_iterations, 3))
+        samples = rng.integers(0, n, size=(ransac_iterations, 3)) if rng is not None \
+            else _default_samples(n, ransac_iterations)
         out = _k_fit_cone_robust(rays, f, checks, seed_axis, seed_half, use_seed, True, samples,
                                  inlier_floor_px, outlier_px)
     status, axis, half, half_std, inliers, rms, xy, cov_xy = out
@@ -1149,6 +1162,15 @@ def _fit_cone_robust(camera: Camera, rays: np.ndarray, rng: np.random.Generator 
     cov_px = _k_sandwich(camera.pixel_jacobian(xy)[0], cov_xy)
     return CentreFit(method="best", axis_cam=axis, half_angle_rad=half, centre_px=centre_px,
                      cov_centre_px2=cov_px, half_angle_std_rad=half_std, inliers=inliers, rms_residual_px=rms)
+
+
+@functools.lru_cache(maxsize=256)
+def _default_samples(n: int, iterations: int) -> np.ndarray:
+    """RANSAC's samples without an ``rng``: those of ``np.random.default_rng(0)``, which depend only
+    on the number of rays (made once per count, read-only)."""
+    samples = np.random.default_rng(0).integers(0, n, size=(iterations, 3))
+    samples.flags.writeable = False
+    return samples
 
 
 def _raise_for(status: int) -> None:

@@ -149,7 +149,7 @@ def _fit_blob(camera: Camera, blob: Blob, edges: EdgePoints, rays: np.ndarray, *
 
 def _sphere_image(camera: Camera, blob: Blob, edges: EdgePoints, rays: np.ndarray, fit: CentreFit,
                   method: Method) -> SphereImage:
-    ellipse = fit.centre_px if method == "ellipse" else ellipse_centre_px(camera, rays[fit.inliers])
+    ellipse = fit.centre_px if method == "ellipse" else ellipse_centre_px(camera, rays, keep=fit.inliers)
     if ellipse is None:
         ellipse = np.full(2, np.nan)
     return SphereImage(blob=blob, edges=edges, rays_cam=rays, fit=fit, ellipse_centre_px=ellipse)

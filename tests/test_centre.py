@@ -650,6 +650,11 @@ def test_seeded_and_ransac_starts_reach_one_fixed_point(small_camera):
     # A clean rim takes the plane start: no draw either.
     clean_rng = _CountingRng(1)
     assert fit_cone_robust(small_camera, good, rng=clean_rng) and clean_rng.draws == 0
+    # Without an rng, RANSAC draws what a generator seeded with 0 draws (kept per number of rays).
+    for _ in range(2):
+        default = fit_cone_robust(small_camera, rays)
+        zero = fit_cone_robust(small_camera, rays, rng=np.random.default_rng(0))
+        assert np.array_equal(default.centre_px, zero.centre_px) and np.array_equal(default.inliers, zero.inliers)
 
 
 def test_ellipse_kernel_matches_the_numpy_fit(small_camera, off_axis_render):
@@ -666,6 +671,11 @@ def test_ellipse_kernel_matches_the_numpy_fit(small_camera, off_axis_render):
         ref = small_camera.normalised_to_pixels(np.array([(cu - small_camera.cx) / small_camera.fx,
                                                           (cv - small_camera.cy) / small_camera.fy]))[0]
         assert np.abs(ellipse_centre_px(small_camera, rays) - ref).max() < REF_CENTRE_TOL_PX
+        # Rays marked to keep give the fit of those rays alone, bit for bit.
+        keep = np.random.default_rng(5).random(len(rays)) < 0.7
+        assert np.array_equal(ellipse_centre_px(small_camera, rays, keep=keep), ellipse_centre_px(small_camera, rays[keep]))
+    with pytest.raises(ValueError, match="keep must be a bool array"):
+        ellipse_centre_px(small_camera, rim, keep=np.ones(len(rim) - 1, dtype=bool))
 
 
 def test_ellipse_of_degenerate_points_is_none(small_camera):
