@@ -453,7 +453,8 @@ def blob_in_box(image: np.ndarray, box: tuple[int, int, int, int], polarity: Lit
         return None
     hull_area = float(cv2.contourArea(cv2.convexHull(contour)))
     solidity = area / hull_area if hull_area > 0 else 0.0
-    (ex, ey), (ea, eb), _ = cv2.fitEllipseDirect(contour.astype(np.float32))
+    # Integer points as they are: OpenCV turns each to float as the cast would, at half the cost.
+    (ex, ey), (ea, eb), _ = cv2.fitEllipseDirect(contour)
     radius = 0.25 * (ea + eb)
     axis_ratio = min(ea, eb) / max(ea, eb) if max(ea, eb) > 0 else 0.0
     if not (min_radius_px <= radius <= max_radius_px):
