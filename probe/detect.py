@@ -331,9 +331,9 @@ def _silhouettes(image: np.ndarray, box: tuple[int, int, int, int], polarity: st
     threshold = 0.5 * (inside + outside)
     # Integer pixels: v > t  <=>  v > floor(t), and v < t  <=>  v <= ceil(t) - 1.
     if polarity == "bright":
-        binary = cv2.threshold(roi, np.floor(threshold), 1, cv2.THRESH_BINARY)[1]
+        binary = cv2.threshold(roi, math.floor(threshold), 1, cv2.THRESH_BINARY)[1]
     else:
-        binary = cv2.threshold(roi, np.ceil(threshold) - 1, 1, cv2.THRESH_BINARY_INV)[1]
+        binary = cv2.threshold(roi, math.ceil(threshold) - 1, 1, cv2.THRESH_BINARY_INV)[1]
     contours, _ = cv2.findContours(binary.astype(np.uint8, copy=False), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     return outside, inside, contours
 
@@ -351,23 +351,26 @@ def _settle_pass(image: np.ndarray, box: tuple[int, int, int, int], polarity: st
     if shapes is None or not shapes[2]:
         return None
     outside, inside, contours = shapes
-    # Plain floats: numpy scalars cost a microsecond an operation.
-    ax, ay = (0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1)) if target is None else (float(target[0]), float(target[1]))
-    rects = [cv2.boundingRect(c) for c in contours]
+    if len(contours) == 1:
+        pick, (x, y, w, h) = 0, cv2.boundingRect(contours[0])
+    else:
+        # Plain floats: numpy scalars cost a microsecond an operation.
+        ax, ay = (0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1)) if target is None else (float(target[0]), float(target[1]))
+        rects = [cv2.boundingRect(c) for c in contours]
 
-    def distance(i: int) -> tuple[float, int]:
-        """From the aim to a silhouette's box centre (ties to the larger one)."""
-        x, y, w, h = rects[i]
-        return math.hypot(c0 + x + 0.5 * (w - 1) - ax, r0 + y + 0.5 * (h - 1) - ay), -w * h
+        def distance(i: int) -> tuple[float, int]:
+            """From the aim to a silhouette's box centre (ties to the larger one)."""
+            x, y, w, h = rects[i]
+            return math.hypot(c0 + x + 0.5 * (w - 1) - ax, r0 + y + 0.5 * (h - 1) - ay), -w * h
 
-    pick = min(range(len(contours)), key=distance)
-    x, y, w, h = rects[pick]
+        pick = min(range(len(contours)), key=distance)
+        x, y, w, h = rects[pick]
     if x == 0 or y == 0 or x + w == c1 - c0 or y + h == r1 - r0:
         # Cut by the region: reach well past it (a settled region never cuts its silhouette).
         settled = box_around((x + c0 - w // 2, y + r0 - h // 2, 2 * w, 2 * h), width, height)
     else:
         settled = box_around((x + c0, y + r0, w, h), width, height)
-    return outside, inside, contours[pick], rects[pick], settled
+    return outside, inside, contours[pick], (x, y, w, h), settled
 
 
 def guess_region(image: np.ndarray, box: tuple[int, int, int, int], polarity: Literal["bright", "dark"],
