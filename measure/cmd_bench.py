@@ -152,6 +152,16 @@ def machine_jitter(runs: int = 300) -> dict:
             "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(max(ms))}
 
 
+def steal_ms() -> float | None:
+    """CPU time the hypervisor has taken from this machine's CPUs since boot (all of them), ms;
+    None where the system does not say (/proc/stat's steal column, in clock ticks)."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return 1e3 * int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def _rss_mb(pid: int | str = "self") -> float:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -201,10 +211,13 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
         rounds = np.array_split(np.arange(frames), min(SEGMENTS, frames))
         parts = [len(p) for p in np.array_split(np.arange(tracked), 2 * len(rounds))]
         step = 0
+        # Wall time of the tracked blocks, and the CPU time the hypervisor took meanwhile.
+        spent = {"wall_s": 0.0, "steal_ms": 0.0 if steal_ms() is not None else None}
 
         def track_block(count: int) -> None:
             nonlocal step
-            due = time.perf_counter()
+            stolen, started = steal_ms(), time.perf_counter()
+            due = started
             for n in range(count + 1):
                 k = (WARMUP_FRAMES + step) % frames
                 step += 1
@@ -219,6 +232,9 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
                 if pose:
                     track_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[k])))
                     track_tips.append((k, pose.tip_world_mm))
+            spent["wall_s"] += time.perf_counter() - started
+            if spent["steal_ms"] is not None:
+                spent["steal_ms"] += steal_ms() - stolen
 
         # Each tracker's view processes rest while the others are timed, so that their polling
         # cores slow none of the others.
@@ -254,7 +270,8 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
     tracked_case["tracked_share"] = modes.count("tracked") / len(modes)
     cases = [_case(size, "search", search_ms, search_err, frames), tracked_case,
              _case(size, "baseline", base_ms, base_err, frames)]
-    extra = {"same_tip_as_search_max_mm": max(same) if same else float("nan"), "tracked_rate_hz": rate_hz}
+    extra = {"same_tip_as_search_max_mm": max(same) if same else float("nan"), "tracked_rate_hz": rate_hz,
+             "tracked_wall_s": spent["wall_s"], "tracked_steal_ms": spent["steal_ms"]}
     extra["decode_png_ms"] = float(np.median(decode))
     extra["speedup_tracked_vs_baseline"] = cases[2]["median_ms"] / cases[1]["median_ms"]
     extra["tip_error_ratio_baseline_vs_tracked"] = cases[2]["tip_rms_mm"] / cases[1]["tip_rms_mm"]
@@ -383,6 +400,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{name}: tracked {extra['speedup_tracked_vs_baseline']:.1f}x faster than the baseline, tip error "
               f"{extra['tip_error_ratio_baseline_vs_tracked']:.0f}x smaller; same tip as the search to "
               f"{extra['same_tip_as_search_max_mm']:.1e} mm; PNG decode {extra['decode_png_ms']:.1f} ms per image")
+        if extra["tracked_steal_ms"] is not None:
+            print(f"{name}: while the tracked frames ran ({extra['tracked_wall_s']:.1f} s), the hypervisor took "
+                  f"{extra['tracked_steal_ms']:.0f} ms of CPU time from this machine (its steal time)")
     if "memory" in out:
         m = out["memory"]
         print(f"memory: {m['frames']} tracked frames, resident set {m['rss_start_mb']:.1f} -> {m['rss_end_mb']:.1f} MB "

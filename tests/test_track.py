@@ -18,6 +18,7 @@ import pytest
 from calibration.probe_file import load_probe
 from conftest import REPO, make_rig, rim_rays_cam, unit
 from measure.cli import main
+from measure.cmd_bench import steal_ms
 from measure.simulate import path_poses, probe_spheres
 from probe.centre import fit_cone_robust
 from probe.detect import blob_in_box, find_blobs
@@ -249,6 +250,11 @@ def test_bench_json_has_the_documented_fields(capsys):
         assert case["median_ms"] > 0 and case["p99_ms"] >= case["median_ms"]
     assert out["speedup_tracked_vs_baseline"] > 0
     assert out["machine"]["cores"] >= 1
+    extra = out["per_resolution"]["960x640"]
+    assert extra["tracked_wall_s"] > 0
+    # The hypervisor's share is known on Linux (/proc/stat), unknown elsewhere.
+    assert extra["tracked_steal_ms"] is None or extra["tracked_steal_ms"] >= 0
+    assert (extra["tracked_steal_ms"] is None) == (steal_ms() is None)
 
 
 def test_bench_feeds_tracked_frames_at_a_rate(capsys):
