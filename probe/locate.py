@@ -99,7 +99,8 @@ def locate_blobs(camera: Camera, image: np.ndarray, blobs: Sequence[Blob], *, me
     edges = [rim_edges(image, blob) for blob in blobs]
     ends = list(itertools.accumulate(len(e) for e in edges))
     if ends and ends[-1]:
-        every = rays_through(camera, np.concatenate([e.points_px for e in edges]) if len(edges) > 1 else edges[0].points_px)
+        points = np.concatenate([e.points_px for e in edges]) if len(edges) > 1 else edges[0].points_px
+        every = rays_through(camera, points)
         rays = [every[a:b] for a, b in zip([0] + ends[:-1], ends)]
     else:
         rays = [np.zeros((0, 3)) for _ in blobs]

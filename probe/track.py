@@ -453,7 +453,7 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
 
 
 def _rigid_inverse(a_from_b: np.ndarray) -> np.ndarray:
-    """``b_from_a`` of a rigid 4x4 transform (a tenth of the time of np.linalg.inv)."""
+    """``b_from_a`` of a rigid 4x4 transform (4.7 against np.linalg.inv's 6.2 us)."""
     out = np.eye(4)
     rot_t = a_from_b[:3, :3].T
     out[:3, :3] = rot_t

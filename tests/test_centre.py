@@ -673,7 +673,8 @@ def test_ellipse_kernel_matches_the_numpy_fit(small_camera, off_axis_render):
         assert np.abs(ellipse_centre_px(small_camera, rays) - ref).max() < REF_CENTRE_TOL_PX
         # Rays marked to keep give the fit of those rays alone, bit for bit.
         keep = np.random.default_rng(5).random(len(rays)) < 0.7
-        assert np.array_equal(ellipse_centre_px(small_camera, rays, keep=keep), ellipse_centre_px(small_camera, rays[keep]))
+        assert np.array_equal(ellipse_centre_px(small_camera, rays, keep=keep),
+                              ellipse_centre_px(small_camera, rays[keep]))
     with pytest.raises(ValueError, match="keep must be a bool array"):
         ellipse_centre_px(small_camera, rim, keep=np.ones(len(rim) - 1, dtype=bool))
 
