@@ -195,7 +195,7 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
         f"interleaved")
     search_ms, search_err, search_tips = [], [], [None] * frames
     base_ms, base_err = [], []
-    track_ms, track_err, track_tips, modes = [], [], [], []
+    track_ms, track_err, track_tips, modes, hedged = [], [], [], [], []
     opencv_threads = cv2.getNumThreads()
     # A second tracker for the searches, so that they leave the tracked sequence alone.
     with _tracker(rig, probe, parallel) as tracker, _tracker(rig, probe, parallel) as searcher:
@@ -229,6 +229,7 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
                     continue
                 track_ms.append(ms)
                 modes.append(info.mode)
+                hedged.append(bool(info.hedged))
                 if pose:
                     track_err.append(float(np.linalg.norm(pose.tip_world_mm - truth[k])))
                     track_tips.append((k, pose.tip_world_mm))
@@ -268,6 +269,8 @@ def bench_resolution(rig: Rig, probe: ProbeGeometry, size: tuple[int, int], *, f
     same = [float(np.linalg.norm(tip - search_tips[k])) for k, tip in track_tips if search_tips[k] is not None]
     tracked_case = _case(size, "tracked", track_ms, track_err, tracked)
     tracked_case["tracked_share"] = modes.count("tracked") / len(modes)
+    # Frames where a view process was late and this process located its view (`hedge_ms`).
+    tracked_case["hedged_share"] = sum(hedged) / len(hedged)
     cases = [_case(size, "search", search_ms, search_err, frames), tracked_case,
              _case(size, "baseline", base_ms, base_err, frames)]
     extra = {"same_tip_as_search_max_mm": max(same) if same else float("nan"), "tracked_rate_hz": rate_hz,
@@ -392,7 +395,8 @@ def run(args: argparse.Namespace) -> int:
           f"{jitter['median_ms']:.2f} ms median, {jitter['p99_ms']:.2f} ms p99, {jitter['max_ms']:.2f} ms at worst")
     print(f"{'resolution':>11s} {'method':>9s} {'median ms':>10s} {'p99 ms':>8s} {'tip RMS mm':>11s} {'frames':>7s}")
     for c in cases:
-        note = f"  ({100 * c['tracked_share']:.0f} % tracked)" if "tracked_share" in c else ""
+        note = (f"  ({100 * c['tracked_share']:.0f} % tracked, {100 * c['hedged_share']:.0f} % hedged)"
+                if "tracked_share" in c else "")
         failed = f"  {c['failed']} without a tip" if c["failed"] else ""
         print(f"{c['resolution'][0]:>5d}x{c['resolution'][1]:<5d} {c['method']:>9s} {c['median_ms']:10.1f} "
               f"{c['p99_ms']:8.1f} {c['tip_rms_mm']:11.5f} {c['frames']:7d}{note}{failed}")

@@ -23,9 +23,11 @@ buffers are reused from frame to frame.
 
 from __future__ import annotations
 
+import collections
 import itertools
 import logging
 import math
+import statistics
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -50,6 +52,10 @@ Mode = Literal["tracked", "searched"]
 Parallel = Literal["processes", "threads", "none"]
 # Rays around each predicted cone whose images bound the predicted silhouette.
 _RIM_SAMPLES = 32
+# A tracked view's result is waited for at least this many times the median of the last
+# HEDGE_WINDOW waits (see ``hedge_ms`` of `ProbeTracker`).
+HEDGE_FACTOR = 4.0
+HEDGE_WINDOW = 100
 
 
 @dataclass(frozen=True)
@@ -61,6 +67,8 @@ class TrackInfo:
     milliseconds: ``view_ms`` locating the spheres in each view,
     ``locate_ms`` all views, ``pose_ms`` the pose from the located spheres,
     ``search_ms`` the full search (0 when none ran) and ``total_ms`` the frame.
+    ``hedged`` are the views located in this process although they have a view process of
+    their own, because it was late (see ``hedge_ms`` of `ProbeTracker`).
     """
 
     mode: Mode
@@ -70,6 +78,7 @@ class TrackInfo:
     pose_ms: float
     search_ms: float
     total_ms: float
+    hedged: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,18 +123,31 @@ class ProbeTracker:
         interval down to 50 Hz). Polling spares the 0.2-0.5 ms a sleeping process took to wake
         on the virtual machine measured, and keeps a core busy: fed at 60 Hz a view process used
         99 % of one. 0 never polls; `rest` stops the polling until the next frame.
-
+    hedge_ms : float or None
+        How long at least, after its own view of a tracked frame, this process waits for a view
+        process's result before it locates that view itself (the same result, bit for bit); the
+        wait is the longer of this and `HEDGE_FACTOR` times the median of the last
+        `HEDGE_WINDOW` waits for that process. A virtual machine's host stops a core now and then
+        for tens of milliseconds: a frame whose view process is stopped then costs the wait and
+        one view instead of the stop. That process's late result is dropped when it comes, and
+        until then its view is located here. The default 5 ms is some twenty times the usual wait
+        (0.27 ms median, 0.9 ms at the 90th percentile on the machine of docs/realtime.md), where
+        2 ms hedged 6-9 % of the bench's frames for nothing. None always waits.
     Use as a context manager, or call `close`, to stop the processes and threads. As with any
     spawned process, a script that tracks with processes guards its entry point
     (``if __name__ == "__main__":``), since each view process imports the script's module.
     """
 
     def __init__(self, rig: Rig, probe: ProbeGeometry, *, options: PoseOptions = PoseOptions(),
-                 min_radius_px: float = 8.0, parallel: Parallel = "processes", poll_s: float = SPIN_S) -> None:
+                 min_radius_px: float = 8.0, parallel: Parallel = "processes", poll_s: float = SPIN_S,
+                 hedge_ms: float | None = 5.0) -> None:
         if len(rig) < 2:
             raise ValueError(f"tracking needs a rig of 2 or more cameras, got {len(rig)}")
         if parallel not in ("processes", "threads", "none"):
             raise ValueError(f"parallel must be 'processes', 'threads' or 'none', got {parallel!r}")
+        if hedge_ms is not None and not (math.isfinite(hedge_ms) and hedge_ms >= 0):
+            raise ValueError(f"hedge_ms must be a time in ms, 0 or more, or None; got {hedge_ms!r}")
+        self._hedge_s = None if hedge_ms is None else 1e-3 * float(hedge_ms)
         self.rig = rig
         self.probe = probe
         self.options = options
@@ -135,6 +157,10 @@ class ProbeTracker:
         self._pool = (ThreadPoolExecutor(max_workers=len(rig), thread_name_prefix="spherecmm-view")
                       if parallel == "threads" else None)
         self._processes: list[ViewProcess | None] = [None] * len(rig)
+        # Views whose process still owes the result of a call this process did itself, and the
+        # last waits for each process's results after this process's own views, s.
+        self._owing = [False] * len(rig)
+        self._waits = [collections.deque(maxlen=HEDGE_WINDOW) for _ in rig.cameras]
         self._cv_threads = None
         if parallel == "processes":
             # Each view has a core of its own: OpenCV's threads would only compete with the others.
@@ -206,22 +232,23 @@ class ProbeTracker:
         predicted = self._predict()
         lasts = [{j: (v.blob.box, v.centre_px, v.blob.polarity, (v.blob.outside_level, v.blob.inside_level))
                   for j, v in seen.items()} for seen in self._seen]
-        views = self._each_view(images, "track", [(predicted, last) for last in lasts])
+        views, hedged = self._each_view(images, "track", [(predicted, last) for last in lasts])
         locate_ms = 1e3 * (time.perf_counter() - started)
         view_ms = tuple(v.ms for v in views)
         lost = [(j, self.rig.cameras[k].name) for k, v in enumerate(views) for j in sorted(v.missing)
                 if j in self._seen[k]]
         if lost:
-            return self._search(images, started, f"sphere {lost[0][0]} lost in {lost[0][1]}", view_ms, locate_ms, 0.0)
+            return self._search(images, started, f"sphere {lost[0][0]} lost in {lost[0][1]}", view_ms, locate_ms,
+                                0.0, hedged)
         t_pose = time.perf_counter()
         pose, why = self._pose(views)
         pose_ms = 1e3 * (time.perf_counter() - t_pose)
         if pose is None or not pose:
             reason = why if pose is None else f"tracked spheres give no pose: {pose.status}: {pose.reason}"
-            return self._search(images, started, reason, view_ms, locate_ms, pose_ms)
+            return self._search(images, started, reason, view_ms, locate_ms, pose_ms, hedged)
         self._accept(pose)
         return pose, TrackInfo("tracked", "", view_ms, locate_ms, pose_ms, 0.0,
-                               1e3 * (time.perf_counter() - started))
+                               1e3 * (time.perf_counter() - started), hedged)
 
     def search(self, images: Sequence[np.ndarray]) -> ProbePose:
         """A full search of one frame, whatever the state (the state is updated from it)."""
@@ -229,17 +256,26 @@ class ProbeTracker:
         return pose
 
     # ----------------------------------------------------------------- internals
-    def _each_view(self, images: Sequence[np.ndarray], kind: str, args: Sequence[tuple] | None = None) -> list:
-        """``view_job`` on every view at once, as ``parallel`` says; a view process that has stopped
-        is replaced by this process (with a warning), so no frame is lost to it."""
+    def _each_view(self, images: Sequence[np.ndarray], kind: str,
+                   args: Sequence[tuple] | None = None) -> tuple[list, tuple[int, ...]]:
+        """``view_job`` on every view at once, as ``parallel`` says, and the views located here
+        although they have a process (hedged); a view process that has stopped is replaced by
+        this process (with a warning), so no frame is lost to it."""
         args = args or [()] * len(images)
         local = [k for k in range(len(images)) if self._processes[k] is None]
-        remote = []
+        remote, hedged = [], []
         for k in range(len(images)):
             proc = self._processes[k]
             if proc is None:
                 continue
             try:
+                if self._owing[k]:
+                    if not proc.answered():
+                        local.append(k)
+                        hedged.append(k)
+                        continue
+                    proc.result()  # the late answer to a view already located here
+                    self._owing[k] = False
                 proc.submit(images[k], kind, *args[k])
                 remote.append(k)
             except ViewProcessError as exc:
@@ -259,23 +295,39 @@ class ProbeTracker:
             for k in local:
                 out[k] = here(k)
         for k in remote:
+            proc = self._processes[k]
             try:
-                out[k] = self._processes[k].result()
+                if kind == "track" and self._hedge_s is not None:
+                    # A tracked view's process that is late has most likely been stopped by the machine.
+                    waits = self._waits[k]
+                    limit = max(self._hedge_s, HEDGE_FACTOR * statistics.median(waits)) if waits else self._hedge_s
+                    t0 = time.perf_counter()
+                    if not proc.answered(limit):
+                        waits.append(limit)
+                        self._owing[k] = True
+                        hedged.append(k)
+                        out[k] = here(k)
+                        continue
+                    waits.append(time.perf_counter() - t0)
+                out[k] = proc.result()
             except ViewProcessError as exc:
                 self._drop_process(k, exc)
                 out[k] = here(k)
-        return out
+        return out, tuple(sorted(hedged))
 
     def _drop_process(self, k: int, exc: Exception) -> None:
         log.warning("%s; camera %s is now located in the main process", exc, self.rig.cameras[k].name)
         self._processes[k].close()
         self._processes[k] = None
+        self._owing[k] = False
 
     def _search(self, images, started: float, reason: str, view_ms, locate_ms: float,
-                pose_ms: float) -> tuple[ProbePose, TrackInfo]:
+                pose_ms: float, hedged: tuple[int, ...] = ()) -> tuple[ProbePose, TrackInfo]:
         log.debug("full search: %s", reason)
         t0 = time.perf_counter()
-        per_view = tuple(self._each_view(images, "search"))
+        per_view, searched_here = self._each_view(images, "search")
+        per_view = tuple(per_view)
+        hedged = tuple(sorted(set(hedged) | set(searched_here)))
         pose = pose_from_views(self.rig, per_view, self.probe, options=self.options)
         search_ms = 1e3 * (time.perf_counter() - t0)
         if pose:
@@ -283,7 +335,7 @@ class ProbeTracker:
         else:
             self.reset()
         return pose, TrackInfo("searched", reason, view_ms, locate_ms, pose_ms, search_ms,
-                               1e3 * (time.perf_counter() - started))
+                               1e3 * (time.perf_counter() - started), hedged)
 
     def _accept(self, pose: ProbePose) -> None:
         self._previous, self._last = self._last, pose.world_from_probe

@@ -121,6 +121,19 @@ class ViewProcess:
             value = _unpacked(tree, layout, flats)
         return value
 
+    def answered(self, seconds: float = 0.0) -> bool:
+        """Whether the submitted call's answer is there, polling for up to ``seconds``; also true
+        when the process has stopped (`result` then says so)."""
+        end = time.perf_counter() + seconds
+        while True:
+            try:
+                if self._results.poll(0):
+                    return True
+            except (OSError, EOFError):
+                return True
+            if time.perf_counter() >= end:
+                return not self._process.is_alive()
+
     def rest(self) -> None:
         """Stop the view process polling for the next call until that call comes (when the caller
         turns to other work, which the polling core would slow)."""

@@ -13,6 +13,7 @@ import multiprocessing
 import multiprocessing.spawn
 import os
 import signal
+import time
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -253,6 +254,8 @@ def test_the_tracker_goes_on_when_a_view_process_dies(lap, caplog):
             tracker.track(images)
         (pid,) = tracker.process_ids
         os.kill(pid, signal.SIGKILL)
+        # Dead, not only signalled: a process merely late is hedged for, not dropped.
+        time.sleep(0.5)
         with caplog.at_level(logging.WARNING, logger="probe.track"):
             pose, info = tracker.track(lap[3])
         assert info.mode == "tracked"
@@ -262,6 +265,37 @@ def test_the_tracker_goes_on_when_a_view_process_dies(lap, caplog):
         assert np.linalg.norm(pose.tip_world_mm - search.tip_world_mm) < 1e-6
         pose, info = tracker.track(lap[4])
         assert info.mode == "tracked" and pose
+
+
+def test_a_stopped_view_process_costs_a_view_not_the_stop(lap):
+    """A view process the machine stops (SIGSTOP here, as a host that takes its core would) is not
+    waited for: this process locates that view itself, with the same result, until the late answer
+    has come, and then uses the process again. (A long hedge keeps a busy test machine from hedging
+    the frames before the stop.)"""
+    with ProbeTracker(RIG, PROBE, parallel="none") as reference:
+        want = [reference.track(images)[0] for images in lap]
+    with ProbeTracker(RIG, PROBE, hedge_ms=300.0) as tracker:
+        (pid,) = tracker.process_ids
+        got = []
+        for n, images in enumerate(lap):
+            if n == 3:
+                os.kill(pid, signal.SIGSTOP)
+            if n == 6:
+                os.kill(pid, signal.SIGCONT)
+                time.sleep(1.0)  # the late answer arrives
+            got.append(tracker.track(images))
+        assert tracker.process_ids == (pid,)
+    hedged = [info.hedged for _, info in got]
+    assert hedged[:3] == [()] * 3
+    assert hedged[3:6] == [(1,)] * 3
+    assert hedged[6:] == [()] * (len(lap) - 6)
+    for (pose, _), ref in zip(got, want):
+        assert np.array_equal(pose.tip_world_mm, ref.tip_world_mm)
+
+
+def test_a_wrong_hedge_is_a_value_error():
+    with pytest.raises(ValueError, match="hedge_ms"):
+        ProbeTracker(RIG, PROBE, parallel="none", hedge_ms=-1.0)
 
 
 def test_the_tracker_goes_on_when_no_view_process_can_start(lap, caplog):
