@@ -113,8 +113,8 @@ class ProbeTracker:
         per camera. The results are the same, bit for bit; only the time differs. On the 2-core
         virtual machine of docs/realtime.md, processes were the fastest once each side polls
         for the other's message instead of sleeping (`probe.views.SPIN_S`): interleaved on the
-        same frames (bench/view_modes.py), 4.8-6.2 ms median a tracked frame against 6.7-7.7 ms
-        one after the other and 11.6-11.9 ms in threads.
+        same frames (bench/view_modes.py), 4.5-5.0 ms median a tracked frame against 6.25-6.43 ms
+        one after the other and 8.95 ms in threads.
         A view process that cannot start or stops is replaced by this process, with a warning.
         `spherecmm bench --parallel` measures a machine.
     poll_s : float
