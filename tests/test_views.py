@@ -144,14 +144,19 @@ def test_a_view_process_computes_what_this_process_computes():
     assert not proc.alive
 
 
-def test_a_result_of_many_arrays_arrives_whole_and_writable():
-    image = np.random.default_rng(2).integers(0, 9, (30, 41), dtype=np.uint8)
-    proc = ViewProcess(arrays_of, ())
+def _answer(job, image: np.ndarray):
+    """``job(image)``'s result, from a view process started for it."""
+    proc = ViewProcess(job, ())
     try:
         proc.submit(image)
-        got = proc.result()
+        return proc.result()
     finally:
         proc.close()
+
+
+def test_a_result_of_many_arrays_arrives_whole_and_writable():
+    image = np.random.default_rng(2).integers(0, 9, (30, 41), dtype=np.uint8)
+    got = _answer(arrays_of, image)
     want = arrays_of(image)
     assert got.keys() == want.keys()
     for key in ("float", "rows", "transposed", "mask", "empty", "ints"):
@@ -165,12 +170,7 @@ def test_a_result_of_many_arrays_arrives_whole_and_writable():
 
 def test_a_result_keeps_its_shared_objects_and_cycles():
     image = np.random.default_rng(3).integers(0, 9, (12, 17), dtype=np.uint8)
-    proc = ViewProcess(shared_parts, ())
-    try:
-        proc.submit(image)
-        got = proc.result()
-    finally:
-        proc.close()
+    got = _answer(shared_parts, image)
     assert type(got) is Whole and type(got.first) is Part
     assert got.first is got.second is got.parts[0] is got.by_name["rim"] is got.by_name["ids"][0]
     assert got.parts[2] is got.parts
