@@ -300,10 +300,14 @@ class ProbeTracker:
                 if kind == "track" and self._hedge_s is not None:
                     # A tracked view's process that is late has most likely been stopped by the machine.
                     waits = self._waits[k]
-                    limit = max(self._hedge_s, HEDGE_FACTOR * statistics.median(waits)) if waits else self._hedge_s
                     t0 = time.perf_counter()
-                    if not proc.answered(limit):
-                        waits.append(limit)
+                    answered = proc.answered(self._hedge_s)
+                    if not answered and waits:
+                        # The median of the last waits only when it matters (it takes a sort).
+                        limit = HEDGE_FACTOR * statistics.median(waits)
+                        answered = proc.answered(limit - (time.perf_counter() - t0))
+                    if not answered:
+                        waits.append(time.perf_counter() - t0)
                         self._owing[k] = True
                         hedged.append(k)
                         out[k] = here(k)
