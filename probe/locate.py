@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 import logging
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -93,10 +93,16 @@ def locate_blob(camera: Camera, image: np.ndarray, blob: Blob, *, method: Method
 def locate_blobs(camera: Camera, image: np.ndarray, blobs: Sequence[Blob], *, method: Method = "best",
                  min_radius_px: float = 8.0, max_radius_px: float | None = None,
                  rng: np.random.Generator | None = None,
-                 seeds: Sequence[tuple[np.ndarray, float] | None] | None = None) -> list[list[SphereImage] | Rejected]:
+                 seeds: Sequence[tuple[np.ndarray, float] | None] | None = None,
+                 until: Callable[[], bool] | None = None) -> list[list[SphereImage] | Rejected] | None:
     """`locate_blob` on each of several blobs of one image (the rim points of all un-distorted at
-    once); ``seeds`` holds one predicted cone or None per blob."""
-    edges = [rim_edges(image, blob) for blob in blobs]
+    once); ``seeds`` holds one predicted cone or None per blob. ``until``, if given, is asked
+    between blobs whether to give up; then None is returned."""
+    edges = []
+    for blob in blobs:
+        if until is not None and until():
+            return None
+        edges.append(rim_edges(image, blob))
     ends = list(itertools.accumulate(len(e) for e in edges))
     if ends and ends[-1]:
         points = np.concatenate([e.points_px for e in edges]) if len(edges) > 1 else edges[0].points_px
@@ -105,8 +111,13 @@ def locate_blobs(camera: Camera, image: np.ndarray, blobs: Sequence[Blob], *, me
     else:
         rays = [np.zeros((0, 3)) for _ in blobs]
     seeds = seeds if seeds is not None else [None] * len(blobs)
-    return [_fit_blob(camera, blob, e, r, method=method, min_radius_px=min_radius_px, max_radius_px=max_radius_px,
-                      rng=rng, seed=seed) for blob, e, r, seed in zip(blobs, edges, rays, seeds)]
+    out = []
+    for blob, e, r, seed in zip(blobs, edges, rays, seeds):
+        if until is not None and until():
+            return None
+        out.append(_fit_blob(camera, blob, e, r, method=method, min_radius_px=min_radius_px,
+                             max_radius_px=max_radius_px, rng=rng, seed=seed))
+    return out
 
 
 def _fit_blob(camera: Camera, blob: Blob, edges: EdgePoints, rays: np.ndarray, *, method: Method,

@@ -31,7 +31,7 @@ import statistics
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Callable, Literal, Sequence
 
 import cv2
 import numpy as np
@@ -282,10 +282,10 @@ class ProbeTracker:
                 self._drop_process(k, exc)
                 local.append(k)
 
-        def here(k: int):
+        def here(k: int, until: Callable[[], bool] | None = None):
             cam = self.rig.cameras[k]
             return view_job(cam, self.probe, self.min_radius_px, images[k], kind, *args[k],
-                            workspace=self._workspaces[k])
+                            workspace=self._workspaces[k], until=until)
 
         out: list = [None] * len(images)
         if self._pool is not None:
@@ -307,11 +307,14 @@ class ProbeTracker:
                         limit = HEDGE_FACTOR * statistics.median(waits)
                         answered = proc.answered(limit - (time.perf_counter() - t0))
                     if not answered:
-                        waits.append(time.perf_counter() - t0)
-                        self._owing[k] = True
-                        hedged.append(k)
-                        out[k] = here(k)
-                        continue
+                        hedged_at = time.perf_counter()
+                        # Given up when the process answers after all: then its answer is taken.
+                        out[k] = here(k, until=proc.answered)
+                        if out[k] is not None:
+                            waits.append(hedged_at - t0)  # at least this long
+                            self._owing[k] = True
+                            hedged.append(k)
+                            continue
                     waits.append(time.perf_counter() - t0)
                 out[k] = proc.result()
             except ViewProcessError as exc:
@@ -411,11 +414,12 @@ _PROCESS_WORKSPACE = Workspace()
 
 
 def view_job(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image: np.ndarray, kind: str, *args,
-             workspace: Workspace | None = None) -> "_ViewResult | ImageResult":
+             workspace: Workspace | None = None,
+             until: Callable[[], bool] | None = None) -> "_ViewResult | ImageResult | None":
     """One view's part of a frame, where ever it runs: "track" (`track_view`, with the predicted
-    pose and the last frame's spheres) or "search" (`probe.locate.locate_in_image`)."""
+    pose and the last frame's spheres; ``until`` as there) or "search" (`probe.locate.locate_in_image`)."""
     if kind == "track":
-        return track_view(camera, probe, min_radius_px, image, *args)
+        return track_view(camera, probe, min_radius_px, image, *args, until=until)
     if kind == "search":
         return locate_in_image(camera, image, method="best", min_radius_px=min_radius_px,
                                workspace=_PROCESS_WORKSPACE if workspace is None else workspace)
@@ -423,12 +427,14 @@ def view_job(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image: 
 
 
 def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image: np.ndarray,
-               predicted: np.ndarray, last: dict[int, tuple]) -> _ViewResult:
+               predicted: np.ndarray, last: dict[int, tuple], *,
+               until: Callable[[], bool] | None = None) -> _ViewResult | None:
     """The probe's spheres in one view, looked for where the predicted pose puts them.
 
     ``predicted`` is ``world_from_probe`` expected in this frame; ``last`` maps the probe
     sphere index of each sphere used in the last frame to its blob's region ``(c0, r0, c1,
-    r1)``, its centre image (2,) px, its polarity and its levels (outside, inside).
+    r1)``, its centre image (2,) px, its polarity and its levels (outside, inside). ``until``,
+    if given, is asked between spheres whether to give the view up; then None is returned.
     """
     t0 = time.perf_counter()
     radii = 0.5 * probe.sphere_diameters_mm
@@ -476,6 +482,8 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
     missing: set[int] = set()
     memo: dict = {}
     for j, (start, near_px) in starts.items():
+        if until is not None and until():
+            return None
         polarity = polarities.get(j, default)
         blob = _holding(groups, centre_px[j], polarity)
         if blob is None:
@@ -490,7 +498,10 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
     # A blob holding one predicted sphere gets its cone as the fit's start; two spheres
     # overlapping in the image make one blob, fitted as the search fits it.
     seeds = [cones[js[0]] if len(js) == 1 else None for _, js in blobs]
-    located = locate_blobs(camera, image, [b for b, _ in blobs], min_radius_px=min_radius_px, seeds=seeds)
+    located = locate_blobs(camera, image, [b for b, _ in blobs], min_radius_px=min_radius_px, seeds=seeds,
+                           until=until)
+    if located is None:
+        return None
     for (blob, js), out in zip(blobs, located):
         if isinstance(out, Rejected):
             missing.update(js)

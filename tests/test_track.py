@@ -24,7 +24,7 @@ from probe.centre import fit_cone_robust
 from probe.detect import blob_in_box, find_blobs
 from probe.pose import track_frame
 from probe.render import Occluder, RenderSettings, render_rig
-from probe.track import ProbeTracker
+from probe.track import ProbeTracker, track_view
 
 PROBE = load_probe(REPO / "configs" / "probe.toml")
 RIG = make_rig()
@@ -236,6 +236,35 @@ def test_memory_does_not_grow_over_tracked_frames(lap, parallel):
     # Peaks depend on how the two view threads interleave, so they get a looser bound.
     assert current[2] - current[1] < 256 * 1024, f"traced at the end of each block {current}"
     assert peaks[2] < 2 * peaks[1], f"peaks {peaks}"
+
+
+def test_a_view_given_up_returns_nothing_and_one_not_given_up_is_unchanged(lap):
+    """A hedged view is given up when its process answers after all (`until`)."""
+    frames = lap[1]
+    with ProbeTracker(RIG, PROBE, parallel="none") as tracker:
+        for images in frames[:3]:
+            tracker.track(images)
+        predicted = tracker._predict()
+        seen = tracker._seen[1]
+    last = {j: (v.blob.box, v.centre_px, v.blob.polarity, (v.blob.outside_level, v.blob.inside_level))
+            for j, v in seen.items()}
+    args = (RIG.cameras[1], PROBE, 8.0, frames[3][1], predicted, last)
+    plain = track_view(*args)
+    asked = []
+
+    def never() -> bool:
+        asked.append(True)
+        return False
+
+    same = track_view(*args, until=never)
+    assert len(asked) >= len(plain.found)  # asked between spheres
+    assert same.found.keys() == plain.found.keys() and same.missing == plain.missing
+    for j in plain.found:
+        assert np.array_equal(same.found[j].centre_px, plain.found[j].centre_px)
+    assert track_view(*args, until=lambda: True) is None
+    # Given up later in the view.
+    calls = iter(range(100))
+    assert track_view(*args, until=lambda: next(calls) >= len(plain.found) + 1) is None
 
 
 # ------------------------------------------------------------------------------ bench
