@@ -266,7 +266,7 @@ def _packable(cls: type) -> bool:
     a dataclass that does not reduce itself."""
     return (dataclasses.is_dataclass(cls) and not hasattr(cls, "__slots__")
             and cls.__reduce_ex__ is object.__reduce_ex__ and cls.__reduce__ is object.__reduce__
-            and getattr(cls, "__setstate__", None) is None)
+            and cls.__getstate__ is object.__getstate__ and getattr(cls, "__setstate__", None) is None)
 
 
 def _packed(result: Any, block: np.ndarray) -> tuple | None:
