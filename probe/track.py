@@ -298,29 +298,36 @@ class ProbeTracker:
             proc = self._processes[k]
             try:
                 if kind == "track" and self._hedge_s is not None:
-                    # A tracked view's process that is late has most likely been stopped by the machine.
-                    waits = self._waits[k]
-                    t0 = time.perf_counter()
-                    answered = proc.answered(self._hedge_s)
-                    if not answered and waits:
-                        # The median of the last waits only when it matters (it takes a sort).
-                        limit = HEDGE_FACTOR * statistics.median(waits)
-                        answered = proc.answered(limit - (time.perf_counter() - t0))
-                    if not answered:
-                        hedged_at = time.perf_counter()
-                        # Given up when the process answers after all: then its answer is taken.
-                        out[k] = here(k, until=proc.answered)
-                        if out[k] is not None:
-                            waits.append(hedged_at - t0)  # at least this long
-                            self._owing[k] = True
-                            hedged.append(k)
-                            continue
-                    waits.append(time.perf_counter() - t0)
+                    out[k] = self._hedged(k, here)
+                    if out[k] is not None:
+                        hedged.append(k)
+                        continue
                 out[k] = proc.result()
             except ViewProcessError as exc:
                 self._drop_process(k, exc)
                 out[k] = here(k)
         return out, tuple(sorted(hedged))
+
+    def _hedged(self, k: int, here: Callable):
+        """View ``k`` located here when its process is late with it (`hedge_ms`: most likely the
+        machine has stopped it), or None when the process's answer is there to take; the wait is
+        recorded for the next limits."""
+        proc, waits = self._processes[k], self._waits[k]
+        t0 = time.perf_counter()
+        answered = proc.answered(self._hedge_s)
+        if not answered and waits:
+            # The median of the last waits only when it matters (it takes a sort).
+            answered = proc.answered(HEDGE_FACTOR * statistics.median(waits) - (time.perf_counter() - t0))
+        if not answered:
+            hedged_at = time.perf_counter()
+            # Given up when the process answers after all: then its answer is taken.
+            value = here(k, until=proc.answered)
+            if value is not None:
+                waits.append(hedged_at - t0)  # at least this long
+                self._owing[k] = True
+                return value
+        waits.append(time.perf_counter() - t0)
+        return None
 
     def _drop_process(self, k: int, exc: Exception) -> None:
         log.warning("%s; camera %s is now located in the main process", exc, self.rig.cameras[k].name)

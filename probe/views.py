@@ -124,15 +124,12 @@ class ViewProcess:
     def answered(self, seconds: float = 0.0) -> bool:
         """Whether the submitted call's answer is there, polling for up to ``seconds``; also true
         when the process has stopped (`result` then says so)."""
-        end = time.perf_counter() + seconds
-        while True:
-            try:
-                if self._results.poll(0):
-                    return True
-            except (OSError, EOFError):
+        try:
+            if _spin(self._results, seconds):
                 return True
-            if time.perf_counter() >= end:
-                return not self._process.is_alive()
+        except (OSError, EOFError):
+            return True
+        return not self._process.is_alive()
 
     def rest(self) -> None:
         """Stop the view process polling for the next call until that call comes (when the caller
@@ -190,14 +187,14 @@ def _stop(requests, results, process) -> None:
     results.close()
 
 
-def _spin(conn, seconds: float) -> None:
-    """Poll ``conn`` for up to ``seconds`` (returns at once when a message is there)."""
-    if seconds <= 0 or conn.poll(0):
-        return
+def _spin(conn, seconds: float) -> bool:
+    """Poll ``conn`` for up to ``seconds``; whether a message is there (at once when it is)."""
     end = time.perf_counter() + seconds
-    while time.perf_counter() < end:
+    while True:
         if conn.poll(0):
-            return
+            return True
+        if time.perf_counter() >= end:
+            return False
 
 
 def _serve(requests, results, job: Callable, context: tuple, spin_s: float, arrays_ref) -> None:
