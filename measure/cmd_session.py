@@ -78,6 +78,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-rms", type=float, default=PoseOptions.max_rms_mm, metavar="MM",
                    help="gate on the pose fit residual, mm")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated rig (default 0)")
+    p.add_argument("--search-every-frame", action="store_true",
+                   help="search each frame in full instead of following the probe from the last frame "
+                        "(the same tips, several times slower)")
+    p.add_argument("--parallel", choices=("processes", "none", "threads"), default="processes",
+                   help="how the views of a frame run: in a process each (default), one after the other, "
+                        "or in threads")
     p.set_defaults(func=run)
 
 
@@ -118,8 +124,10 @@ class StatusLine:
 def status_text(r: "FrameReport") -> str:
     """The status line for a frame."""
     rate = f"{r.rate_hz:5.1f} Hz" if np.isfinite(r.rate_hz) else "  --- Hz"
+    kind = "tracked" if r.mode == "tracked" else "search "
+    took = f"  {r.frame_ms:5.1f} ms {kind}" if np.isfinite(r.frame_ms) else ""
     seen = "/".join(str(n) for n in r.spheres_seen)
-    head = f"frame {r.frame:6d}  {rate}  spheres {seen}"
+    head = f"frame {r.frame:6d}  {rate}{took}  spheres {seen}"
     if r.tip_world_mm is not None:
         t = r.tip_world_mm
         body = (f"  used {r.spheres_used}  rms {r.rms_mm * 1000:5.1f} um  "
@@ -166,13 +174,15 @@ def run(args: argparse.Namespace) -> int:
                           label_from_source=args.feature is None, resume=args.resume,
                           wall_clock=getattr(source, "wall_clock", True), connect=args.connect,
                           pose_options=PoseOptions(max_rms_mm=args.max_rms),
-                          log_options=LogOptions(image_every=args.image_every), on_reply=reply, on_frame=on_frame)
+                          log_options=LogOptions(image_every=args.image_every), on_reply=reply, on_frame=on_frame,
+                          tracking=not args.search_every_frame, parallel=args.parallel)
     except BaseException:
         trigger.close()
         raise
     summary = session.run_source(source, max_frames=args.frames)
     status.close()
     print(f"session {summary.out_dir}: run {summary.run}, {len(summary.points)} points ({summary.new_points} new), "
-          f"{summary.frames} frames ({summary.tracked_frames} tracked) in {summary.elapsed_s:.1f} s; "
+          f"{summary.frames} frames ({summary.posed_frames} with a pose, {summary.searched_frames} searched in full) "
+          f"in {summary.elapsed_s:.1f} s; "
           f"ended: {summary.ended_by}; recording {summary.recording}", file=sys.stderr)
     return 0

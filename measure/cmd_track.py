@@ -14,6 +14,7 @@ from measure.errors import UserError
 from measure.images import read_image
 from measure.sources import SequenceSource
 from probe.pose import PoseOptions, ProbePose, track_frame
+from probe.track import ProbeTracker
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,6 +28,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-rms", type=float, default=PoseOptions.max_rms_mm, metavar="MM",
                    help="gate on the fit residual, mm")
     p.add_argument("--json", action="store_true", help="print one JSON object per frame")
+    p.add_argument("--search-every-frame", action="store_true",
+                   help="--sequence: search each frame in full instead of following the probe from the last "
+                        "frame (the same tips, several times slower)")
+    p.add_argument("--parallel", choices=("processes", "none", "threads"), default="processes",
+                   help="--sequence: how the views of a frame run (default: in a process each)")
     p.set_defaults(func=run)
 
 
@@ -66,12 +72,17 @@ def run(args: argparse.Namespace) -> int:
         if args.images:
             raise UserError("give images or --sequence, not both")
         source = SequenceSource(args.sequence, rig)
-        for frame in source:
-            pose, _ = track_frame(rig, frame.images, probe, options=options)
-            if args.json:
-                print(json.dumps({"frame": frame.index, **pose_json(pose)}), flush=True)
-            else:
-                print(_line(pose, f"frame {frame.index:5d}"), flush=True)
+        with ProbeTracker(rig, probe, options=options, parallel=args.parallel) as tracker:
+            for frame in source:
+                if args.search_every_frame:
+                    pose, mode = tracker.search(frame.images), "searched"
+                else:
+                    pose, info = tracker.track(frame.images)
+                    mode = info.mode
+                if args.json:
+                    print(json.dumps({"frame": frame.index, "mode": mode, **pose_json(pose)}), flush=True)
+                else:
+                    print(_line(pose, f"frame {frame.index:5d} ({mode[0]})"), flush=True)
         return 0
     if len(args.images) != len(rig):
         raise UserError(f"{len(args.images)} images given, {args.rig} has {len(rig)} cameras (one image each)")

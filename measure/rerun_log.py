@@ -6,7 +6,9 @@ Entity paths nest as the frames do (a child's data is in its parent's frame):
 ``world``                                  view coordinates RDF (the world is a camera-like frame)
 ``world/rig/<camera>``                     ``Transform3D`` world_from_cam (static)
 ``world/rig/<camera>/image``               ``Pinhole`` (K, resolution, RDF; static) and the
-                                           camera's image per frame (``EncodedImage``, JPEG)
+                                           camera's image (``EncodedImage``, JPEG) of every
+                                           ``image_every``-th frame the encoder is free for,
+                                           and of every frame a point is taken on
 ``world/rig/<camera>/image/rims``          ``Points2D``: located rim edge points, distorted px
                                            (every ``rim_stride``-th)
 ``world/rig/<camera>/image/centres``       ``Points2D``: located sphere centres, distorted px
@@ -20,7 +22,8 @@ Entity paths nest as the frames do (a child's data is in its parent's frame):
 ``world/points/<feature>/<n>``             point ``n``: ``Points3D`` (float32, for the viewer)
                                            plus its exact float64 record (``AnyValues``, below)
 ``plots/rms_mm``, ``plots/rim_rms_px``,    per-frame ``Scalars``: pose residual, rim residual,
-``plots/rate_hz``, ``plots/spheres``       processing rate, spheres located (all views)
+``plots/rate_hz``, ``plots/spheres``,      processing rate, spheres located (all views), the
+``plots/frame_ms``                         per-frame stage's time
 ``log``                                    ``TextLog``: points taken, features, tracking lost
 ``session``                                ``AnyValues`` (static): format, probe, tip, cameras
 =========================================  =====================================================
@@ -33,11 +36,19 @@ where numbers): ``point`` (its number), ``tip_world_mm`` (3), ``cov_tip_world_mm
 row-major), ``stylus_world`` (3), ``rms_mm``, ``time_s``, ``source_frame``, ``run``, ``spheres``,
 ``feature``, ``kind``, ``side``, ``trigger``; the frame number is ``source_frame`` (a component
 may not share the name of the ``frame`` timeline). `measure.recording` reads them back.
+
+Images are encoded and logged on a thread of their own: a 4872x3248 JPEG takes 36 ms, several
+tracked frames, and the per-frame stage must never wait for it. A frame whose images come
+while the encoder is still busy with earlier ones goes without (counted, and said in the log
+at the end), unless a point is taken on it.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import queue
+import threading
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,6 +81,9 @@ POINT_TEXTS = ("feature", "kind", "side", "trigger")
 _PALETTE = np.array([[230, 25, 75], [60, 180, 75], [0, 130, 200], [245, 130, 48], [145, 30, 180],
                      [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212], [0, 128, 128]],
                     dtype=np.uint8)
+# The same as packed 0xRRGGBBAA: rerun takes those as they are, where it converts RGB per point.
+_PALETTE_RGBA = ((_PALETTE[:, 0].astype(np.uint32) << 24) | (_PALETTE[:, 1].astype(np.uint32) << 16)
+                 | (_PALETTE[:, 2].astype(np.uint32) << 8) | np.uint32(0xFF))
 
 
 @dataclass(frozen=True)
@@ -179,6 +193,7 @@ class SessionLog:
             viewer = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
             viewer.set_sinks(rr.GrpcSink(grpc_url(connect)), default_blueprint=blueprint)
         self.rec = _Streams(file_stream, viewer, connect)
+        self._images = _ImageEncoder(self)
         self._trail: list[np.ndarray] = []
         self._tracking = False
         self._frames = 0
@@ -215,26 +230,30 @@ class SessionLog:
             self.rec.set_time("capture_time", duration=float(timestamp_s))
 
     # ------------------------------------------------------------------ frames
+    @property
+    def images_left_out(self) -> int:
+        """Frames whose images were due but not logged, the encoder being busy."""
+        return self._images.left_out
+
     def log_frame(self, frame: "Frame", pose: "ProbePose", per_view: Sequence["ImageResult"], *,
-                  rate_hz: float) -> None:
-        """Everything about one frame: images, rims, centres, the pose, the tip, the plots."""
+                  rate_hz: float, frame_ms: float = float("nan"), point_taken: bool = False) -> None:
+        """Everything about one frame: images, rims, centres, the pose, the tip, the plots
+        (``frame_ms``: the per-frame stage's time on it). The images of a frame a point was
+        taken on (``point_taken``) are always logged."""
         rec, opt = self.rec, self.options
         self._set_time(frame.index, frame.timestamp_s)
-        log_images = opt.image_every > 0 and self._frames % opt.image_every == 0
+        due = opt.image_every > 0 and self._frames % opt.image_every == 0
         self._frames += 1
+        if due or point_taken:
+            self._images.offer(frame.index, frame.timestamp_s, frame.images, always=point_taken)
         n_spheres = 0
-        for cam, image, result in zip(self.rig.cameras, frame.images, per_view):
+        for cam, result in zip(self.rig.cameras, per_view):
             base = image_path(cam.name)
-            if log_images:
-                img8 = image if image.dtype == np.uint8 else (image >> 8).astype(np.uint8)
-                ok, jpeg = cv2.imencode(".jpg", img8, [cv2.IMWRITE_JPEG_QUALITY, opt.jpeg_quality])
-                if ok:
-                    rec.log(base, rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
             rims, colours, centres = [], [], []
             for k, sphere in enumerate(result.spheres):
                 pts = np.asarray(sphere.edges.points_px, dtype=np.float64)[::opt.rim_stride]
                 rims.append(pts)
-                colours.append(np.repeat(_PALETTE[k % len(_PALETTE)][None], len(pts), axis=0))
+                colours.append(np.repeat(_PALETTE_RGBA[k % len(_PALETTE_RGBA)], len(pts)))
                 centres.append(sphere.fit.centre_px)
             n_spheres += len(result.spheres)
             if rims:
@@ -259,17 +278,21 @@ class SessionLog:
             rec.log("plots/rim_rms_px", rr.Scalars(float(pose.rim_rms_px)))
         if np.isfinite(rate_hz):
             rec.log("plots/rate_hz", rr.Scalars(float(rate_hz)))
+        if np.isfinite(frame_ms):
+            rec.log("plots/frame_ms", rr.Scalars(float(frame_ms)))
         rec.log("plots/spheres", rr.Scalars(float(n_spheres)))
 
     def _log_pose(self, pose: "ProbePose") -> None:
         rec, probe = self.rec, self.probe
         rec.log("world/probe", rr.Transform3D(**_matrix_parts(pose.world_from_probe)))
-        rec.log("world/probe/spheres", rr.Points3D(probe.sphere_centres_probe_mm,
-                                                   radii=0.5 * probe.sphere_diameters_mm,
-                                                   colors=[200, 200, 200]))
-        centroid = probe.sphere_centres_probe_mm.mean(axis=0)
-        rec.log("world/probe/stylus", rr.LineStrips3D([np.stack([probe.tip_probe_mm, centroid])],
-                                                      radii=0.8, colors=[160, 160, 160]))
+        if not self._tracking:
+            # In the probe's frame, so the same until tracking is lost (which clears them).
+            rec.log("world/probe/spheres", rr.Points3D(probe.sphere_centres_probe_mm,
+                                                       radii=0.5 * probe.sphere_diameters_mm,
+                                                       colors=[200, 200, 200]))
+            centroid = probe.sphere_centres_probe_mm.mean(axis=0)
+            rec.log("world/probe/stylus", rr.LineStrips3D([np.stack([probe.tip_probe_mm, centroid])],
+                                                          radii=0.8, colors=[160, 160, 160]))
         if pose.spheres:
             rec.log("world/located", rr.Points3D(np.array([s.centre_world_mm for s in pose.spheres]),
                                                  radii=1.0, labels=[str(s.index) for s in pose.spheres],
@@ -324,11 +347,81 @@ class SessionLog:
         self.rec.flush()
 
     def close(self) -> None:
-        """Flush, write the file's footer and disconnect."""
+        """Log the images still queued, flush, write the file's footer and disconnect."""
         if self._closed:
             return
         self._closed = True
-        self.rec.close()
+        try:
+            self._images.close()
+            if self._images.left_out:
+                self.rec.log("log", rr.TextLog(f"images of {self._images.left_out} frames left out: the encoder "
+                                               f"was busy with earlier ones", level="WARN"))
+        finally:
+            self.rec.close()
+
+
+class _ImageEncoder:
+    """Encodes a frame's images (JPEG) and logs them, at that frame's time, on a thread of its own.
+
+    At most one offered frame waits beside the one being encoded; a further one is left out
+    (counted) unless it must be logged. An error of the file stream is raised by the next
+    `offer` or by `close`.
+    """
+
+    def __init__(self, session_log: SessionLog):
+        self._log = session_log
+        self._queue: queue.Queue = queue.Queue()
+        self._waiting = 0
+        self._lock = threading.Lock()
+        self._error: BaseException | None = None
+        self.left_out = 0
+        self._thread = threading.Thread(target=self._run, name="spherecmm-images", daemon=True)
+        self._thread.start()
+
+    def offer(self, index: int, timestamp_s: float, images: Sequence[np.ndarray], *, always: bool) -> None:
+        self._raise()
+        with self._lock:
+            if self._waiting >= 2 and not always:
+                self.left_out += 1
+                return
+            self._waiting += 1
+        self._queue.put((index, timestamp_s, list(images)))
+
+    def _run(self) -> None:
+        session_log, quality = self._log, self._log.options.jpeg_quality
+        try:
+            # Linux nices a thread of its own: the per-frame stage goes first when the cores are short.
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+        except (AttributeError, OSError):
+            pass
+        while (item := self._queue.get()) is not None:
+            index, timestamp_s, images = item
+            try:
+                if self._error is None:
+                    session_log._set_time(index, timestamp_s)
+                    for cam, image in zip(session_log.rig.cameras, images):
+                        img8 = image if image.dtype == np.uint8 else (image >> 8).astype(np.uint8)
+                        ok, jpeg = cv2.imencode(".jpg", img8, [cv2.IMWRITE_JPEG_QUALITY, quality])
+                        if ok:
+                            session_log.rec.log(image_path(cam.name),
+                                                rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+            except BaseException as exc:  # kept for the session's thread to raise
+                self._error = exc
+            finally:
+                with self._lock:
+                    self._waiting -= 1
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def close(self) -> None:
+        """Log what is queued and stop."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        self._raise()
 
 
 class _Streams:

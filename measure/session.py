@@ -1,7 +1,9 @@
 """Measurement sessions: track every frame, take points on a trigger, keep them crash-safe.
 
-A session runs the per-frame stage (`probe.pose.track_frame`) on every frame of a source
-(`measure.sources`), asks its trigger (`measure.triggers`) what to do, and takes a point from a
+A session runs the per-frame stage on every frame of a source (`measure.sources`): the probe is
+followed from frame to frame (`probe.track.ProbeTracker`: only the regions its last pose
+predicts, the views at once; a full search on the first frame and whenever a sphere is lost,
+with the same tip as a search of every frame), or searched for in every frame. It asks its trigger (`measure.triggers`) what to do, and takes a point from a
 tracked frame: the tip centre, its covariance, the frame, the time, the fit residual, the
 feature label and the stylus direction. The point is appended to ``DIR/points.csv`` and
 flushed and ``fsync``-ed before anything else happens, then logged to the rerun recording
@@ -45,6 +47,7 @@ from measure.rerun_log import LogOptions, SessionLog
 from measure.triggers import (DEFAULT_FEATURE, BadCommand, Command, Feature, Quit, SetFeature, TakePoint,
                               Trigger)
 from probe.pose import PoseOptions, ProbePose, track_frame
+from probe.track import Parallel, ProbeTracker
 
 log = logging.getLogger(__name__)
 
@@ -242,11 +245,14 @@ class FrameReport:
     rate_hz: float
     points: int
     feature: Feature
+    mode: str = "searched"
+    frame_ms: float = float("nan")
 
 
 @dataclass(frozen=True, eq=False)
 class SessionSummary:
-    """How a run of a session ended."""
+    """How a run of a session ended: ``posed_frames`` gave a pose; ``searched_frames`` were
+    searched in full (the others were tracked from the last frame's pose)."""
 
     out_dir: Path
     run: int
@@ -255,7 +261,8 @@ class SessionSummary:
     points: tuple[TakenPoint, ...]
     new_points: int
     frames: int
-    tracked_frames: int
+    posed_frames: int
+    searched_frames: int
     elapsed_s: float
     ended_by: str
 
@@ -303,6 +310,10 @@ class Session:
         Receives each answer to the operator (a point taken, a feature switched, an error).
     on_frame : callable(FrameReport), optional
         Receives a report after each frame (the live status line).
+    tracking : bool
+        Follow the probe from frame to frame (the default), or search every frame in full.
+    parallel : {"processes", "none", "threads"}
+        How the tracker runs the views (see `probe.track.ProbeTracker`).
     """
 
     def __init__(self, rig: Rig, probe: ProbeGeometry, out_dir: str | Path, *, trigger: Trigger,
@@ -310,7 +321,8 @@ class Session:
                  wall_clock: bool = True, connect: str | None = None,
                  pose_options: PoseOptions = PoseOptions(), log_options: LogOptions = LogOptions(),
                  on_reply: Callable[[str], None] | None = None,
-                 on_frame: Callable[[FrameReport], None] | None = None):
+                 on_frame: Callable[[FrameReport], None] | None = None,
+                 tracking: bool = True, parallel: Parallel = "processes"):
         if len(rig) < 2:
             raise UserError("a session needs a rig of two or more cameras")
         self.rig, self.probe, self.trigger = rig, probe, trigger
@@ -361,12 +373,15 @@ class Session:
         self._pending: collections.deque[Command] = collections.deque()
         self._quit: str | None = None
         self._frames = 0
-        self._tracked = 0
+        self._posed = 0
         self._last_wall: float | None = None
         self._rate_hz = float("nan")
+        self._searched = 0
         self._started = time.perf_counter()
         self._new_points = 0
         self._closed = False
+        # Last, so that nothing above can fail with view processes started.
+        self._tracker = ProbeTracker(rig, probe, options=pose_options, parallel=parallel) if tracking else None
 
     @staticmethod
     def _read_meta(path: Path) -> dict:
@@ -393,9 +408,16 @@ class Session:
                 inst = 1.0 / dt
                 self._rate_hz = inst if not np.isfinite(self._rate_hz) else 0.8 * self._rate_hz + 0.2 * inst
         self._last_wall = now
-        pose, per_view = track_frame(self.rig, frame.images, self.probe, options=self.pose_options)
+        if self._tracker is not None:
+            pose, info = self._tracker.track(frame.images)
+            per_view, mode, frame_ms = info.views, info.mode, info.total_ms
+        else:
+            t0 = time.perf_counter()
+            pose, per_view = track_frame(self.rig, frame.images, self.probe, options=self.pose_options)
+            mode, frame_ms = "searched", 1e3 * (time.perf_counter() - t0)
+        self._searched += mode == "searched"
         self._frames += 1
-        self._tracked += bool(pose)
+        self._posed += bool(pose)
         tip = pose.tip_world_mm if pose else None
         self._pending.extend(self.trigger.poll(frame.timestamp_s, tip))
         self.log.set_frame(frame.index, frame.timestamp_s)
@@ -416,13 +438,14 @@ class Session:
                 else:
                     self.on_reply(f"no point: frame {frame.index}: {pose.status}: {pose.reason}")
                 break
-        self.log.log_frame(frame, pose, per_view, rate_hz=self._rate_hz)
+        self.log.log_frame(frame, pose, per_view, rate_hz=self._rate_hz, frame_ms=frame_ms,
+                           point_taken=taken is not None)
         if self.on_frame is not None:
             self.on_frame(FrameReport(
                 frame=frame.index, time_s=frame.timestamp_s, status=pose.status, reason=pose.reason,
                 spheres_seen=tuple(len(r.spheres) for r in per_view), spheres_used=len(pose.spheres),
                 rms_mm=pose.rms_mm, tip_world_mm=tip, rate_hz=self._rate_hz, points=len(self.points),
-                feature=self.feature))
+                feature=self.feature, mode=mode, frame_ms=frame_ms))
         return taken
 
     def _take(self, frame, pose: ProbePose, trigger: str) -> TakenPoint:
@@ -479,7 +502,8 @@ class Session:
         return SessionSummary(
             out_dir=self.out_dir, run=self.run, recording=self.recording, points_csv=self.out_dir / POINTS_FILE,
             points=tuple(self.points), new_points=self._new_points, frames=self._frames,
-            tracked_frames=self._tracked, elapsed_s=time.perf_counter() - self._started, ended_by=ended_by)
+            posed_frames=self._posed, searched_frames=self._searched, elapsed_s=time.perf_counter() - self._started,
+            ended_by=ended_by)
 
     def close(self) -> None:
         """Stop the trigger, close points.csv and the recording (idempotent)."""
@@ -489,8 +513,12 @@ class Session:
         try:
             self.trigger.close()
         finally:
-            self._points_file.close()
-            self.log.close()
+            try:
+                self._points_file.close()
+                self.log.close()
+            finally:
+                if self._tracker is not None:
+                    self._tracker.close()
 
     def __enter__(self) -> "Session":
         return self

@@ -68,7 +68,9 @@ class TrackInfo:
     ``locate_ms`` all views, ``pose_ms`` the pose from the located spheres,
     ``search_ms`` the full search (0 when none ran) and ``total_ms`` the frame.
     ``hedged`` are the views located in this process although they have a view process of
-    their own, because it was late (see ``hedge_ms`` of `ProbeTracker`).
+    their own, because it was late (see ``hedge_ms`` of `ProbeTracker`). ``views`` holds each
+    view's located spheres, rig order: a search's whole result, or the tracked spheres in probe
+    order (for the rims and centres a session logs).
     """
 
     mode: Mode
@@ -79,6 +81,7 @@ class TrackInfo:
     search_ms: float
     total_ms: float
     hedged: tuple[int, ...] = ()
+    views: tuple[ImageResult, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -247,8 +250,9 @@ class ProbeTracker:
             reason = why if pose is None else f"tracked spheres give no pose: {pose.status}: {pose.reason}"
             return self._search(images, started, reason, view_ms, locate_ms, pose_ms, hedged)
         self._accept(pose)
+        located = tuple(ImageResult(tuple(v.found[j] for j in sorted(v.found)), ()) for v in views)
         return pose, TrackInfo("tracked", "", view_ms, locate_ms, pose_ms, 0.0,
-                               1e3 * (time.perf_counter() - started), hedged)
+                               1e3 * (time.perf_counter() - started), hedged, located)
 
     def search(self, images: Sequence[np.ndarray]) -> ProbePose:
         """A full search of one frame, whatever the state (the state is updated from it)."""
@@ -349,7 +353,7 @@ class ProbeTracker:
         else:
             self.reset()
         return pose, TrackInfo("searched", reason, view_ms, locate_ms, pose_ms, search_ms,
-                               1e3 * (time.perf_counter() - started), hedged)
+                               1e3 * (time.perf_counter() - started), hedged, per_view)
 
     def _accept(self, pose: ProbePose) -> None:
         self._previous, self._last = self._last, pose.world_from_probe

@@ -389,6 +389,12 @@ def test_track_sequence_prints_a_line_per_frame(files, capsys):
     for line, tip in zip(lines, truth):
         assert line["status"] == "ok"
         assert np.linalg.norm(np.subtract(line["tip_mm"], tip)) < 0.05
+    assert lines[0]["mode"] == "searched" and {x["mode"] for x in lines} <= {"tracked", "searched"}
+    assert main(["track", str(rig_path), str(REPO / "configs" / "probe.toml"), "--sequence",
+                 str(root / "seq"), "--json", "--search-every-frame", "--parallel", "none"]) == 0
+    again = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert [x["mode"] for x in again] == ["searched"] * 3
+    assert np.abs(np.subtract([x["tip_mm"] for x in again], [x["tip_mm"] for x in lines])).max() < 1e-6
 
 
 @pytest.mark.parametrize("case", ["one image", "no such sequence", "mismatched counts"])

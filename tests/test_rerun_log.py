@@ -137,3 +137,52 @@ def test_a_file_cut_inside_a_message_is_read_up_to_its_last_whole_message(record
     back = read_recording(cut).points
     assert len(back) == 2 and all(a.same_as(b) for a, b in zip(back, summary.points))
     assert whole_messages_length(b"not an rrd") is None
+
+
+def _frames_with(path: Path, entity: str, component: str) -> list[int]:
+    """The ``frame`` timeline values of the rows of ``entity`` that hold ``component``."""
+    out = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for chunk in rc.RrdReader(path).stream():
+            if chunk.entity_path != entity:
+                continue
+            batch = chunk.to_record_batch()
+            if component in batch.schema.names and "frame" in batch.schema.names:
+                out.extend(batch.column("frame").to_pylist())
+    return sorted(out)
+
+
+def test_images_wait_for_no_frame_but_a_points_frame_keeps_them(tmp_path):
+    # Full-size noise images: each JPEG takes tens of ms, the frames come at once.
+    from measure.cmd_bench import CONFIGS, scaled_rig
+    from calibration.rig import load_rig
+    from measure.sources import Frame
+    from probe.locate import ImageResult
+    from probe.pose import ProbePose
+
+    rig = scaled_rig(load_rig(CONFIGS / "rig.toml"), 4872, 3248)
+    probe = load_probe(REPO / "configs" / "probe.toml")
+    rng = np.random.default_rng(3)
+    images = tuple(rng.integers(0, 256, (cam.height, cam.width), dtype=np.uint8) for cam in rig.cameras)
+    path = tmp_path / "s.rrd"
+    session_log = SessionLog(path, rig=rig, probe=probe, recording_id="test", run=1, wall_clock=False,
+                             options=LogOptions(image_every=1, jpeg_quality=90))
+    empty = tuple(ImageResult((), ()) for _ in rig.cameras)
+    frames, taken = 30, 17
+    for i in range(frames):
+        session_log.log_frame(Frame(i, i / 60, images), ProbePose("too few spheres", "test"), empty,
+                              rate_hz=60.0, frame_ms=5.0, point_taken=i == taken)
+    left_out = session_log.images_left_out
+    session_log.close()
+    for cam in rig.cameras:
+        logged = _frames_with(path, "/" + image_path(cam.name), "EncodedImage:blob")
+        assert 0 in logged and taken in logged
+        assert len(logged) + left_out == frames
+    assert left_out > 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        texts = [t for chunk in rc.RrdReader(path).stream() if chunk.entity_path == "/log"
+                 for t in chunk.to_record_batch().column("TextLog:text").to_pylist()]
+    assert any(f"images of {left_out} frames left out" in str(t) for t in texts), texts
+    assert _frames_with(path, "/plots/frame_ms", "Scalars:scalars") == list(range(frames))

@@ -165,6 +165,29 @@ def test_dwell_takes_one_point_per_scripted_touch(sim, tmp_path):
     assert [p.point for p in read_points_csv(summary.points_csv)] == [1, 2, 3]
 
 
+def test_a_tracked_session_takes_the_points_a_search_of_every_frame_takes(sim, tmp_path):
+    rig, probe, part, touches = sim
+    rng = np.random.default_rng(8)
+    script = probing_script(rig, probe, [touches[0], touches[1], touches[4]], rng=rng, frame_rate_hz=5.0,
+                            hold_frames=6, move_frames=8)
+    frames = list(SimSource(rig, probe, script, rng=rng))
+    summaries, modes = {}, {}
+    for name, tracking in (("tracked", True), ("searched", False)):
+        seen = []
+        session = Session(rig, probe, tmp_path / name, trigger=DwellTrigger(radius_mm=0.3, time_s=0.2),
+                          wall_clock=False, tracking=tracking, on_frame=lambda r: seen.append(r.mode))
+        summaries[name], modes[name] = session.run_source(frames), seen
+    tracked, searched = summaries["tracked"], summaries["searched"]
+    assert len(tracked.points) == len(searched.points) == 3
+    for a, b in zip(tracked.points, searched.points):
+        assert (a.frame, a.feature) == (b.frame, b.feature)
+        assert np.abs(a.tip_world_mm - b.tip_world_mm).max() < 1e-6
+    assert searched.searched_frames == searched.frames == len(frames) and set(modes["searched"]) == {"searched"}
+    # Searched: the first frame and wherever the scripted moves outrun the prediction.
+    assert tracked.searched_frames == modes["tracked"].count("searched") < len(frames) / 2
+    assert tracked.posed_frames == searched.posed_frames == len(frames)
+
+
 def test_serial_footswitch_over_a_pty_takes_a_point_per_byte(sim, tmp_path):
     rig, probe, part, touches = sim
     rng = np.random.default_rng(6)
@@ -278,3 +301,17 @@ def test_session_refusals_are_one_line(tmp_path, capsys):
     assert len(err) == 4 and all(line.startswith("spherecmm: error: ") for line in err)
     assert "no session to resume" in err[0] and "--serial" in err[1] and "tv:1" in err[2]
     assert "--resume" in err[3]
+
+
+def test_session_command_tracks_or_searches_every_frame(tmp_path, capsys):
+    rig_path = tmp_path / "rig.toml"
+    write_rig(rig_path, simulated_rig())
+    base = ["session", "--rig", str(rig_path), "--probe", str(PROBE), "--source", "sim", "--trigger", "dwell",
+            "--frames", "4", "--image-every", "0"]
+    assert main(base + ["--out", str(tmp_path / "a"), "--search-every-frame"]) == 0
+    err = capsys.readouterr().err
+    assert "4 frames (4 with a pose, 4 searched in full)" in err and "ms search" in err
+    assert main(base + ["--out", str(tmp_path / "b"), "--parallel", "none"]) == 0
+    err = capsys.readouterr().err
+    searched = int(re.search(r"4 frames \(4 with a pose, (\d) searched in full\)", err).group(1))
+    assert 1 <= searched < 4 and "ms tracked" in err
