@@ -9,6 +9,10 @@ rest while the others run. Prints the median, 90th and 99th percentile of the tr
 frames per way, and checks that every way gave the same tips.
 
     .venv/bin/python bench/view_modes.py [--modes processes,none] [--turns 24] [--size 4872x3248] [--rate HZ]
+                                         [--hedges 5,2,none]
+
+``--hedges`` runs the processes way once per ``hedge_ms`` of `probe.track.ProbeTracker` (``none``:
+never hedge) and prints the share of hedged frames.
 """
 
 from __future__ import annotations
@@ -39,12 +43,24 @@ def main() -> int:
     ap.add_argument("--turns", type=int, default=24, help="turns of ten frames per way (default 24)")
     ap.add_argument("--size", default="4872x3248", help="stereo image size WxH (default 4872x3248)")
     ap.add_argument("--rate", type=float, default=0.0, help="feed frames at this rate, Hz (default: back to back)")
+    ap.add_argument("--hedges", default="", help="hedge_ms values for the processes way, ms or none (default: 5)")
     args = ap.parse_args()
-    modes = args.modes.split(",")
-    for mode in modes:
+    ways: dict[str, dict] = {}
+    for mode in args.modes.split(","):
         if mode not in ("processes", "none", "threads"):
             print(f"view_modes: unknown mode {mode!r} in --modes", file=sys.stderr)
             return 2
+        if mode == "processes" and args.hedges:
+            for text in args.hedges.split(","):
+                try:
+                    hedge = None if text == "none" else float(text)
+                except ValueError:
+                    print(f"view_modes: --hedges takes ms or none, got {text!r}", file=sys.stderr)
+                    return 2
+                ways[f"processes, hedge {text}"] = {"parallel": mode, "hedge_ms": hedge}
+        else:
+            ways[mode] = {"parallel": mode}
+    modes = list(ways)
     try:
         width, height = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
@@ -55,8 +71,9 @@ def main() -> int:
     poses = path_poses(FRAMES, rig, probe)
     print(f"rendering {FRAMES} stereo frames at {width}x{height}", flush=True)
     frames = render_held(rig, probe, poses, 1, need_shared=True)
-    trackers = {mode: ProbeTracker(rig, probe, parallel=mode) for mode in modes}
+    trackers = {mode: ProbeTracker(rig, probe, **ways[mode]) for mode in modes}
     times = {mode: [] for mode in modes}
+    hedged = {mode: 0 for mode in modes}
     tips = {mode: {} for mode in modes}
     try:
         for tracker in trackers.values():
@@ -72,6 +89,7 @@ def main() -> int:
                     pose, info = tracker.track(list(frames[k]))
                     if i >= 2 and info.mode == "tracked":
                         times[mode].append(info.total_ms)
+                        hedged[mode] += bool(info.hedged)
                     if pose:
                         tips[mode].setdefault(k, pose.tip_world_mm)
                 tracker.rest()
@@ -85,7 +103,8 @@ def main() -> int:
     for mode in modes:
         ms = np.array(times[mode])
         print(f"  {mode:10s} median {np.median(ms):6.2f} ms   p90 {np.percentile(ms, 90):6.2f}   "
-              f"p99 {np.percentile(ms, 99):6.2f}   ({len(ms)} frames)")
+              f"p99 {np.percentile(ms, 99):6.2f}   over 10 ms {np.mean(ms > 10):6.1%}   "
+              f"hedged {hedged[mode] / len(ms):5.1%}   ({len(ms)} frames)")
     first = tips[modes[0]]
     worst = max((float(np.linalg.norm(tips[m][k] - first[k])) for m in modes[1:] for k in first if k in tips[m]),
                 default=0.0)

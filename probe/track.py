@@ -473,6 +473,8 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
     centre_ok = np.isfinite(centre_px).all(axis=1).tolist()
     starts: dict[int, tuple] = {}
     for j in range(n):
+        if until is not None and until():
+            return None
         (x0, y0), (x1, y1) = lows[j], highs[j]
         if not usable[j] or x1 < 0 or y1 < 0 or x0 >= camera.width or y0 >= camera.height:
             continue
