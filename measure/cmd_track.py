@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
                 if args.json:
                     print(json.dumps({"frame": frame.index, "mode": mode, **pose_json(pose)}), flush=True)
                 else:
-                    print(_line(pose, f"frame {frame.index:5d} ({mode[0]})"), flush=True)
+                    print(_line(pose, f"frame {frame.index:5d} {mode}"), flush=True)
         return 0
     if len(args.images) != len(rig):
         raise UserError(f"{len(args.images)} images given, {args.rig} has {len(rig)} cameras (one image each)")

@@ -3,9 +3,10 @@
 A session runs the per-frame stage on every frame of a source (`measure.sources`): the probe is
 followed from frame to frame (`probe.track.ProbeTracker`: only the regions its last pose
 predicts, the views at once; a full search on the first frame and whenever a sphere is lost,
-with the same tip as a search of every frame), or searched for in every frame. It asks its trigger (`measure.triggers`) what to do, and takes a point from a
-tracked frame: the tip centre, its covariance, the frame, the time, the fit residual, the
-feature label and the stylus direction. The point is appended to ``DIR/points.csv`` and
+with the same tip as a search of every frame), or searched for in every frame. It asks its
+trigger (`measure.triggers`) what to do, and takes a point from a frame with a pose: the tip
+centre, its covariance, the frame, the time, the fit residual, the feature label and the stylus
+direction. The point is appended to ``DIR/points.csv`` and
 flushed and ``fsync``-ed before anything else happens, then logged to the rerun recording
 (flushed as well) and only then reported as taken: a session killed at any moment, even with
 SIGKILL, loses no point it reported. ``resume`` continues a session folder: numbering goes on
@@ -47,7 +48,7 @@ from measure.rerun_log import LogOptions, SessionLog
 from measure.triggers import (DEFAULT_FEATURE, BadCommand, Command, Feature, Quit, SetFeature, TakePoint,
                               Trigger)
 from probe.pose import PoseOptions, ProbePose, track_frame
-from probe.track import Parallel, ProbeTracker
+from probe.track import Mode, Parallel, ProbeTracker
 
 log = logging.getLogger(__name__)
 
@@ -245,7 +246,7 @@ class FrameReport:
     rate_hz: float
     points: int
     feature: Feature
-    mode: str = "searched"
+    mode: Mode = "searched"
     frame_ms: float = float("nan")
 
 
