@@ -30,6 +30,7 @@ import numpy as np
 from calibration.rig import Rig
 from measure.errors import UserError
 from measure.images import read_image
+from probe.shared import SharedPool
 
 if TYPE_CHECKING:
     from calibration.probe_file import ProbeGeometry
@@ -174,6 +175,8 @@ class CameraSource:
     (so the exposures are as close in time as USB allows), then retrieves, converts to 8-bit
     grey and checks the size against the rig. Timestamps are the wall-clock time of the grab.
     For metrology, cameras should be hardware-triggered; this source does not configure that.
+    The grey images are written into shared memory (`probe.shared.SharedPool`), where the
+    tracker's view processes read them without the copy any other image costs them.
     """
 
     wall_clock = True
@@ -193,6 +196,7 @@ class CameraSource:
             cap.set(cv2.CAP_PROP_FRAME_WIDTH, cam.width)
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, cam.height)
             self._captures.append(cap)
+        self._pool = SharedPool()
 
     def __iter__(self) -> Iterator[Frame]:
         import cv2
@@ -206,14 +210,17 @@ class CameraSource:
                     return
                 images = []
                 for cap, cam in zip(self._captures, self.rig.cameras):
-                    ok, image = cap.retrieve()
+                    ok, raw = cap.retrieve()
                     if not ok:
                         return
-                    if image.ndim == 3:
-                        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-                    if image.shape != (cam.height, cam.width):
-                        raise UserError(f"camera {cam.name!r} delivers {image.shape[1]}x{image.shape[0]} px, "
+                    if raw.shape[:2] != (cam.height, cam.width):
+                        raise UserError(f"camera {cam.name!r} delivers {raw.shape[1]}x{raw.shape[0]} px, "
                                         f"the rig says {cam.width}x{cam.height}")
+                    image = self._pool.take((cam.height, cam.width), raw.dtype)
+                    if raw.ndim == 3:
+                        cv2.cvtColor(raw, cv2.COLOR_BGR2GRAY, dst=image)
+                    else:
+                        np.copyto(image, raw)
                     images.append(image)
                 yield Frame(index=n, timestamp_s=stamp, images=tuple(images))
                 n += 1

@@ -1,15 +1,18 @@
 """Images in shared memory, which the tracker's view processes read where they lie.
 
 `shared_empty` gives a numpy array in a block of POSIX shared memory. An image
-held in one (a frame source that fills such buffers, the bench's frames) goes
-to another process as a small `ImageRef`, with no copy; any other image is
-first copied into a shared buffer of the receiving side (`Staging`). A block is
+held in one (a frame source that fills such buffers from a `SharedPool`, the
+bench's frames) goes to another process as a small `ImageRef`, with no copy; any
+other image is first copied into a shared buffer of the receiving side
+(`Staging`: 2.4 ms for a 4872x3248 8-bit image on the machine of docs/realtime.md,
+half a tracked frame). A block is
 unlinked when its array is garbage collected, or at exit.
 """
 
 from __future__ import annotations
 
 import logging
+import sys
 import weakref
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -108,3 +111,40 @@ class Staging:
             self._buffer = shared_empty(image.shape, image.dtype)
         np.copyto(self._buffer, image)
         return reference(self._buffer)
+
+
+class SharedPool:
+    """Arrays in shared memory for a frame source to fill, one per image.
+
+    `take` hands out an array of the pool again only once nothing refers to it any more (no
+    frame, view or queue holds it or a view of it), so an image still in use, e.g. waiting
+    for the recording's encoder, is never overwritten; when none is free a new one is made.
+    """
+
+    def __init__(self) -> None:
+        self._arrays: dict[tuple, list[np.ndarray]] = {}
+        # What `_references` counts for an array only the pool's list holds (the interpreter's
+        # own references differ between versions): measured, not assumed.
+        self._unused = _references([np.empty(0)], 0)
+
+    def take(self, shape: tuple[int, ...], dtype) -> np.ndarray:
+        """A shared C-ordered array of this shape and type, its contents undefined."""
+        key = (tuple(int(n) for n in shape), np.dtype(dtype).str)
+        arrays = self._arrays.setdefault(key, [])
+        for k in range(len(arrays)):
+            if _references(arrays, k) == self._unused:  # a view of it holds it too, as its base
+                return arrays[k]
+        try:
+            arrays.append(shared_empty(key[0], key[1]))
+        except OSError as exc:
+            # Still images, which then cost the view processes a copy.
+            log.warning("no shared memory for a frame (%s); its images are copied to the view processes", exc)
+            arrays.append(np.empty(key[0], key[1]))
+        return arrays[-1]
+
+    def __len__(self) -> int:
+        return sum(len(a) for a in self._arrays.values())
+
+
+def _references(arrays: list, k: int) -> int:
+    return sys.getrefcount(arrays[k])

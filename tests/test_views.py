@@ -24,7 +24,7 @@ from conftest import REPO, make_rig
 from measure.simulate import path_poses, probe_spheres
 from probe.pose import track_frame
 from probe.render import RenderSettings, render_rig
-from probe.shared import Attached, Staging, reference, shared_empty
+from probe.shared import Attached, SharedPool, Staging, reference, shared_empty
 from probe.track import ProbeTracker
 from probe.views import RESULT_BYTES, ViewProcess, ViewProcessError
 
@@ -127,6 +127,69 @@ def test_staging_copies_only_what_is_not_shared():
         assert np.array_equal(attached.array(ref), plain)
     finally:
         attached.close()
+
+
+def test_a_pooled_array_is_handed_out_again_only_when_nothing_holds_it():
+    pool = SharedPool()
+    first = pool.take((20, 30), np.uint8)
+    second = pool.take((20, 30), np.uint8)
+    assert first is not second and len(pool) == 2
+    assert reference(first) is not None and reference(second) is not None
+    address = first.ctypes.data
+    del first
+    again = pool.take((20, 30), np.uint8)
+    assert again.ctypes.data == address and len(pool) == 2
+    part = again[5:10, 3:8]          # a view keeps its base in use
+    del again
+    third = pool.take((20, 30), np.uint8)
+    assert third.ctypes.data != address and len(pool) == 3
+    del part
+    assert pool.take((20, 30), np.uint8).ctypes.data == address
+    assert pool.take((30, 20), np.uint16).shape == (30, 20) and len(pool) == 4
+
+
+def test_camera_frames_lie_in_shared_memory_and_are_not_overwritten_while_held(monkeypatch):
+    """A stand-in for cv2.VideoCapture: no camera can exist on the build machines. Everything after
+    the capture (the grey conversion into the pool, the size check, the frames) is the real code."""
+    import cv2
+
+    from measure.sources import CameraSource
+
+    rig = make_rig()
+    height, width = rig.cameras[0].height, rig.cameras[0].width
+
+    class StandIn:
+        def __init__(self, device):
+            self.device, self.n = device, 0
+
+        def isOpened(self):
+            return True
+
+        def set(self, prop, value):
+            return True
+
+        def grab(self):
+            self.n += 1
+            return self.n <= 12
+
+        def retrieve(self):
+            return True, np.full((height, width, 3), 10 * self.n + self.device, np.uint8)
+
+        def release(self):
+            pass
+
+    monkeypatch.setattr(cv2, "VideoCapture", StandIn)
+    kept = []
+    for frame in CameraSource([0, 1], rig):
+        assert all(reference(image) is not None for image in frame.images)
+        if frame.index % 4 == 0:
+            kept.append(frame)          # e.g. waiting for the recording's encoder
+    assert len(kept) == 3
+    for frame in kept:
+        n = frame.index + 1
+        for device, image in enumerate(frame.images):
+            bgr = np.full((1, 1, 3), 10 * n + device, np.uint8)
+            assert image.shape == (height, width) and np.all(image == cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)[0, 0])
 
 
 # ----------------------------------------------------------------------------- view processes
