@@ -9,10 +9,12 @@ rest while the others run. Prints the median, 90th and 99th percentile of the tr
 frames per way, and checks that every way gave the same tips.
 
     .venv/bin/python bench/view_modes.py [--modes processes,none] [--turns 24] [--size 4872x3248] [--rate HZ]
-                                         [--hedges 5,2,none]
+                                         [--hedges 5,2,none] [--private]
 
 ``--hedges`` runs the processes way once per ``hedge_ms`` of `probe.track.ProbeTracker` (``none``:
-never hedge) and prints the share of hedged frames.
+never hedge) and prints the share of hedged frames. ``--private`` adds the processes way on copies of
+the frames in private memory, as a source that does not fill shared buffers delivers them (each
+image is then copied for the view process).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ def main() -> int:
     ap.add_argument("--size", default="4872x3248", help="stereo image size WxH (default 4872x3248)")
     ap.add_argument("--rate", type=float, default=0.0, help="feed frames at this rate, Hz (default: back to back)")
     ap.add_argument("--hedges", default="", help="hedge_ms values for the processes way, ms or none (default: 5)")
+    ap.add_argument("--private", action="store_true", help="also the processes way on frames in private memory")
     args = ap.parse_args()
     ways: dict[str, dict] = {}
     for mode in args.modes.split(","):
@@ -60,6 +63,8 @@ def main() -> int:
                 ways[f"processes, hedge {text}"] = {"parallel": mode, "hedge_ms": hedge}
         else:
             ways[mode] = {"parallel": mode}
+    if args.private:
+        ways["processes, private frames"] = {"parallel": "processes"}
     modes = list(ways)
     try:
         width, height = (int(v) for v in args.size.lower().split("x"))
@@ -71,14 +76,16 @@ def main() -> int:
     poses = path_poses(FRAMES, rig, probe)
     print(f"rendering {FRAMES} stereo frames at {width}x{height}", flush=True)
     frames = render_held(rig, probe, poses, 1, need_shared=True)
+    private = np.array(frames)
+    held = {mode: private if mode.endswith("private frames") else frames for mode in modes}
     trackers = {mode: ProbeTracker(rig, probe, **ways[mode]) for mode in modes}
     times = {mode: [] for mode in modes}
     hedged = {mode: 0 for mode in modes}
     tips = {mode: {} for mode in modes}
     try:
-        for tracker in trackers.values():
+        for mode, tracker in trackers.items():
             for k in range(3):
-                tracker.track(list(frames[k]))
+                tracker.track(list(held[mode][k]))
             tracker.rest()
         for turn in range(args.turns):
             for mode, tracker in trackers.items():
@@ -86,7 +93,7 @@ def main() -> int:
                 for i in range(TURN):
                     k = (turn * TURN + i) % FRAMES
                     due = wait_for_frame(due, args.rate)
-                    pose, info = tracker.track(list(frames[k]))
+                    pose, info = tracker.track(list(held[mode][k]))
                     if i >= 2 and info.mode == "tracked":
                         times[mode].append(info.total_ms)
                         hedged[mode] += bool(info.hedged)
