@@ -8,7 +8,7 @@ memory, fed at a camera's rate (``--rate``; 0: as fast as they go), with a point
 every ``--point-every`` frames. Prints, per way: the per-frame stage's median and 99th
 percentile (``frame_ms``), the whole step's (`measure.session.Session.process`: the stage, the
 trigger and the logging), how many frames were searched, how many frames' images the recording
-holds and how many were left out (`measure.rerun_log`); and checks that both ways took the same points.
+holds and how many were left out (`measure.rerun_log`), the recording's size a frame; and checks that both ways took the same points.
 
     .venv/bin/python bench/session_rate.py [--size 4872x3248] [--frames 300] [--rate 60] [--point-every 50]
 """
@@ -77,7 +77,7 @@ def run_session(rig, probe, held, frames: int, rate_hz: float, point_every: int,
         points = [p for p in session.points if p.frame >= LAP]
     finally:
         session.close()
-    return stage_ms, step_ms, modes, left_out, points
+    return stage_ms, step_ms, modes, left_out, points, session.recording.stat().st_size / (LAP + frames)
 
 
 def main() -> int:
@@ -99,7 +99,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for tracking in [w == "tracked" for w in args.ways.split(",")]:
             name = "tracked" if tracking else "searched every frame"
-            stage, step, modes, left_out, points = run_session(rig, probe, held, args.frames, args.rate,
+            stage, step, modes, left_out, points, bytes_per_frame = run_session(rig, probe, held, args.frames, args.rate,
                                                                args.point_every, args.image_every, tracking,
                                                                Path(tmp) / name)
             taken[tracking] = points
@@ -107,7 +107,7 @@ def main() -> int:
                   f"session step {np.median(step):6.1f} / {np.percentile(step, 99):6.1f} ms (median / p99)   "
                   f"searched {modes.count('searched')} of {len(modes)}   "
                   f"images of {len(modes) - left_out if args.image_every else 0} frames logged, {left_out} left out   "
-                  f"{len(points)} points", flush=True)
+                  f"{len(points)} points   recording {bytes_per_frame / 1e3:.0f} kB a frame", flush=True)
     if len(taken) < 2:
         return 0
     a, b = taken[True], taken[False]

@@ -553,6 +553,7 @@ class DemoSession:
     points: tuple[TakenPoint, ...]
     touches: int
     frames: int
+    searched_frames: int
     features: tuple
     relations: tuple
     truth_errors: dict[str, dict[str, float]]
@@ -563,7 +564,8 @@ class DemoSession:
     def describe(self) -> str:
         """A few lines for the terminal: the points, the fitted features against the truth, the files."""
         lines = [f"Simulated probing session: {len(self.points)} points ({self.touches} scripted touches, dwell "
-                 f"trigger) in {self.frames} frames, {self.elapsed_s:.0f} s; tracker 1-sigma "
+                 f"trigger) in {self.frames} frames ({self.searched_frames} searched in full, the others "
+                 f"followed from the last), {self.elapsed_s:.0f} s; tracker 1-sigma "
                  f"{self.tip_sigma_mm * 1000:.1f} um per coordinate",
                  "feature  kind      points  fitted (tip compensated)                  error vs the simulated part"]
         for f in self.features:
@@ -723,7 +725,8 @@ def run_demo_session(out_dir: str | Path, *, rng: np.random.Generator,
              "mesh": session_dir / "part.stl", "session_json": session_dir / SESSION_FILE, **written}
     return DemoSession(
         session_dir=session_dir, review_dir=review_dir, files=files, points=recording.points,
-        touches=len(touches), frames=summary.frames, features=review.features, relations=review.relations,
+        touches=len(touches), frames=summary.frames, searched_frames=summary.searched_frames,
+        features=review.features, relations=review.relations,
         truth_errors=truth_errors(review.features, part), tip_sigma_mm=tip_sigma,
         mesh_rms_mm=review.mesh.rms_mm if review.mesh is not None else float("nan"),
         elapsed_s=time.perf_counter() - started)
