@@ -3,7 +3,7 @@
 A session runs the per-frame stage on every frame of a source (`measure.sources`): the probe is
 followed from frame to frame (`probe.track.ProbeTracker`: only the regions its last pose
 predicts, the views at once; a full search on the first frame and whenever a sphere is lost,
-with the same tip as a search of every frame), or searched for in every frame. It asks its
+with two cameras the same tip as a search of every frame), or searched for in every frame. It asks its
 trigger (`measure.triggers`) what to do, and takes a point from a frame with a pose: the tip
 centre, its covariance, the frame, the time, the fit residual, the feature label and the stylus
 direction. The point is appended to ``DIR/points.csv`` and
