@@ -314,4 +314,5 @@ def test_session_command_tracks_or_searches_every_frame(tmp_path, capsys):
     assert main(base + ["--out", str(tmp_path / "b"), "--parallel", "none"]) == 0
     err = capsys.readouterr().err
     searched = int(re.search(r"4 frames \(4 with a pose, (\d) searched in full\)", err).group(1))
-    assert 1 <= searched < 4 and "ms tracked" in err
+    # The status line shows at most every 0.1 s, so which frames it showed is not asserted.
+    assert 1 <= searched < 4 and re.search(r"\d ms (tracked|search)", err)
