@@ -82,8 +82,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="search each frame in full instead of following the probe from the last frame "
                         "(the same tips, several times slower)")
     p.add_argument("--parallel", choices=("processes", "none", "threads"), default="processes",
-                   help="how the views of a frame run: in a process each (default), one after the other, "
-                        "or in threads")
+                   help="how the tracker runs the views of a frame: in a process each (default), one after "
+                        "the other, or in threads (--search-every-frame runs them one after the other)")
     p.set_defaults(func=run)
 
 

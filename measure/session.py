@@ -314,7 +314,8 @@ class Session:
     tracking : bool
         Follow the probe from frame to frame (the default), or search every frame in full.
     parallel : {"processes", "none", "threads"}
-        How the tracker runs the views (see `probe.track.ProbeTracker`).
+        How the tracker runs the views (see `probe.track.ProbeTracker`); without ``tracking``
+        they run one after the other (`probe.pose.track_frame`).
     """
 
     def __init__(self, rig: Rig, probe: ProbeGeometry, out_dir: str | Path, *, trigger: Trigger,
