@@ -28,6 +28,7 @@ import numpy as np
 
 from calibration.probe_file import load_probe
 from calibration.rig import load_rig
+from measure.cmd_track import add_tracking_options
 from measure.errors import UserError
 from measure.triggers import DEFAULT_FEATURE, DwellTrigger, LineTrigger, SerialTrigger, parse_feature_option
 from probe.pose import PoseOptions
@@ -78,12 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-rms", type=float, default=PoseOptions.max_rms_mm, metavar="MM",
                    help="gate on the pose fit residual, mm")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated rig (default 0)")
-    p.add_argument("--search-every-frame", action="store_true",
-                   help="search each frame in full instead of following the probe from the last frame "
-                        "(the same tips, several times slower)")
-    p.add_argument("--parallel", choices=("processes", "none", "threads"), default="processes",
-                   help="how the tracker runs the views of a frame: in a process each (default), one after "
-                        "the other, or in threads (--search-every-frame runs them one after the other)")
+    add_tracking_options(p)
     p.set_defaults(func=run)
 
 

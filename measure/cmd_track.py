@@ -28,12 +28,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-rms", type=float, default=PoseOptions.max_rms_mm, metavar="MM",
                    help="gate on the fit residual, mm")
     p.add_argument("--json", action="store_true", help="print one JSON object per frame")
-    p.add_argument("--search-every-frame", action="store_true",
-                   help="--sequence: search each frame in full instead of following the probe from the last "
-                        "frame (the same tips, several times slower)")
-    p.add_argument("--parallel", choices=("processes", "none", "threads"), default="processes",
-                   help="--sequence: how the views of a frame run (default: in a process each)")
+    add_tracking_options(p, applies_to="--sequence: ")
     p.set_defaults(func=run)
+
+
+def add_tracking_options(p: argparse.ArgumentParser, *, applies_to: str = "") -> None:
+    """``--search-every-frame`` and ``--parallel``, for the commands that run `probe.track.ProbeTracker`."""
+    p.add_argument("--search-every-frame", action="store_true",
+                   help=f"{applies_to}search each frame in full instead of following the probe from the last "
+                        f"frame (the same tips, several times slower)")
+    p.add_argument("--parallel", choices=("processes", "none", "threads"), default="processes",
+                   help=f"{applies_to}how the views of a frame run: in a process each (default), one after the "
+                        f"other, or in threads")
 
 
 def pose_json(pose: ProbePose) -> dict:

@@ -47,7 +47,7 @@ from measure.errors import UserError
 from measure.rerun_log import LogOptions, SessionLog
 from measure.triggers import (DEFAULT_FEATURE, BadCommand, Command, Feature, Quit, SetFeature, TakePoint,
                               Trigger)
-from probe.pose import PoseOptions, ProbePose, track_frame
+from probe.pose import PoseOptions, ProbePose
 from probe.track import Mode, Parallel, ProbeTracker
 
 log = logging.getLogger(__name__)
@@ -314,8 +314,7 @@ class Session:
     tracking : bool
         Follow the probe from frame to frame (the default), or search every frame in full.
     parallel : {"processes", "none", "threads"}
-        How the tracker runs the views (see `probe.track.ProbeTracker`); without ``tracking``
-        they run one after the other (`probe.pose.track_frame`).
+        How the tracker runs the views (see `probe.track.ProbeTracker`).
     """
 
     def __init__(self, rig: Rig, probe: ProbeGeometry, out_dir: str | Path, *, trigger: Trigger,
@@ -382,8 +381,9 @@ class Session:
         self._started = time.perf_counter()
         self._new_points = 0
         self._closed = False
+        self._tracking = tracking
         # Last, so that nothing above can fail with view processes started.
-        self._tracker = ProbeTracker(rig, probe, options=pose_options, parallel=parallel) if tracking else None
+        self._tracker = ProbeTracker(rig, probe, options=pose_options, parallel=parallel)
 
     @staticmethod
     def _read_meta(path: Path) -> dict:
@@ -410,13 +410,10 @@ class Session:
                 inst = 1.0 / dt
                 self._rate_hz = inst if not np.isfinite(self._rate_hz) else 0.8 * self._rate_hz + 0.2 * inst
         self._last_wall = now
-        if self._tracker is not None:
-            pose, info = self._tracker.track(frame.images)
-            per_view, mode, frame_ms = info.views, info.mode, info.total_ms
-        else:
-            t0 = time.perf_counter()
-            pose, per_view = track_frame(self.rig, frame.images, self.probe, options=self.pose_options)
-            mode, frame_ms = "searched", 1e3 * (time.perf_counter() - t0)
+        if not self._tracking:
+            self._tracker.reset()  # the next frame is searched in full
+        pose, info = self._tracker.track(frame.images)
+        per_view, mode, frame_ms = info.views, info.mode, info.total_ms
         self._searched += mode == "searched"
         self._frames += 1
         self._posed += bool(pose)
@@ -519,8 +516,7 @@ class Session:
                 self._points_file.close()
                 self.log.close()
             finally:
-                if self._tracker is not None:
-                    self._tracker.close()
+                self._tracker.close()
 
     def __enter__(self) -> "Session":
         return self
