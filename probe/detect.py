@@ -377,9 +377,72 @@ def guess_region(image: np.ndarray, box: tuple[int, int, int, int], polarity: Li
                  levels: tuple[float, float], near_px: np.ndarray) -> tuple[int, int, int, int] | None:
     """Where `blob_in_box` will most likely settle, from one cheap pass at known ``levels``
     (outside, inside; e.g. the sphere's in the last frame) instead of measured ones: a start
-    that then often settles in one pass. Where it starts changes no blob, only the passes."""
+    that then often settles in one pass. Where it starts changes no blob, only the passes.
+
+    The silhouette under ``near_px`` is traced row by row from there, which reads a few pixels a
+    row; only when that point is not on a silhouette, or the silhouette meets the region's edge,
+    are the region's contours found as `blob_in_box` finds them."""
+    c0, r0, c1, r1 = (int(v) for v in box)
+    x, y = float(near_px[0]), float(near_px[1])
+    if c1 - c0 >= 3 and r1 - r0 >= 3 and math.isfinite(x) and math.isfinite(y):
+        u, v = int(round(x)) - c0, int(round(y)) - r0
+        if 0 <= u < c1 - c0 and 0 <= v < r1 - r0:
+            threshold = 0.5 * (levels[0] + levels[1])
+            bright = polarity == "bright"
+            # The threshold of `_silhouettes`, as an integer: beyond it means > for bright, <= for dark.
+            level = math.floor(threshold) if bright else math.ceil(threshold) - 1
+            traced = _trace_extent(image[r0:r1, c0:c1], level, bright, u, v)
+            if traced[2] > 0:
+                x0, y0, w, h = traced
+                return box_around((x0 + c0, y0 + r0, w, h), *image.shape[::-1])
     found = _settle_pass(image, box, polarity, np.asarray(near_px, dtype=np.float64), levels)
     return None if found is None else found[-1]
+
+
+@numba.njit(cache=True, nogil=True)
+def _trace_extent(roi, level, bright, u, v):
+    """Bounding box (x, y, w, h) of the silhouette through pixel (u, v) of ``roi``, its pixels those
+    beyond ``level`` (> for bright, <= for dark), traced a row at a time up and down from row v
+    through the pixels within one column of the row before (so 8-connected); w = 0 when (u, v) is
+    not beyond the level or the silhouette reaches the region's edge."""
+    h, w = roi.shape
+    fail = (0, 0, 0, 0)
+    if not _beyond(roi[v, u], level, bright):
+        return fail
+    a, b = u, u
+    row = roi[v]
+    while a > 0 and _beyond(row[a - 1], level, bright):
+        a -= 1
+    while b < w - 1 and _beyond(row[b + 1], level, bright):
+        b += 1
+    x0, x1, y0, y1 = a, b, v, v
+    for direction in (-1, 1):
+        lo, hi, y = a, b, v + direction
+        while 0 <= y < h:
+            row = roi[y]
+            p, q = max(lo - 1, 0), min(hi + 1, w - 1)
+            while p <= q and not _beyond(row[p], level, bright):
+                p += 1
+            if p > q:
+                break
+            while not _beyond(row[q], level, bright):
+                q -= 1
+            while p > 0 and _beyond(row[p - 1], level, bright):
+                p -= 1
+            while q < w - 1 and _beyond(row[q + 1], level, bright):
+                q += 1
+            lo, hi = p, q
+            x0, x1 = min(x0, lo), max(x1, hi)
+            y0, y1 = min(y0, y), max(y1, y)
+            y += direction
+    if x0 == 0 or y0 == 0 or x1 == w - 1 or y1 == h - 1:
+        return fail
+    return (x0, y0, x1 - x0 + 1, y1 - y0 + 1)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _beyond(value, level, bright):
+    return value > level if bright else value <= level
 
 
 def blob_in_box(image: np.ndarray, box: tuple[int, int, int, int], polarity: Literal["bright", "dark"], *,

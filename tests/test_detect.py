@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from probe.detect import _levels, _mask_centroid, blob_in_box, find_blobs, guess_region
+from probe.detect import _levels, _mask_centroid, _settle_pass, blob_in_box, find_blobs, guess_region
 
 
 def _reference_levels(roi: np.ndarray, polarity: str) -> tuple[float, float] | None:
@@ -84,3 +84,24 @@ def test_a_guessed_region_is_where_the_blob_settles_and_changes_no_blob():
         assert again.box == settled.box and np.array_equal(again.mask, settled.mask)
     # Nothing beyond the given levels: no guess.
     assert guess_region(image, (0, 0, 60, 60), "bright", levels, np.array([30.0, 30.0])) is None
+
+
+@pytest.mark.parametrize("polarity", ["bright", "dark"])
+def test_traced_guess_is_the_contour_guess(polarity):
+    """The guess traced row by row from the predicted centre is the region the contours at the
+    same levels give, also beside a second sphere; where the sphere meets the region's edge the
+    contours are used, which reach past it."""
+    inside, outside = (200, 30) if polarity == "bright" else (20, 180)
+    image = np.full((300, 400), outside, dtype=np.uint8)
+    cv2.circle(image, (180, 150), 50, inside, -1)
+    cv2.circle(image, (262, 120), 22, inside, -1)
+    image = cv2.GaussianBlur(image, (0, 0), 1.0)
+    image = (image + np.random.default_rng(3).normal(0, 2.0, image.shape)).clip(0, 255).astype(np.uint8)
+    settled = blob_in_box(image, (110, 80, 250, 220), polarity, near_px=np.array([180.0, 150.0]))
+    levels = (settled.outside_level, settled.inside_level)
+    c0, r0, c1, r1 = settled.box
+    for dx, dy in ((0, 0), (8, -5), (-11, 6), (15, 0), (0, -60)):
+        shifted = (c0 + dx, r0 + dy, c1 + dx, r1 + dy)
+        near = settled.centre_px + np.array([0.3 * dx, 0.3 * dy])
+        contours = _settle_pass(image, shifted, polarity, near, levels)
+        assert guess_region(image, shifted, polarity, levels, near) == contours[-1]
