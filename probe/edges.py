@@ -22,10 +22,12 @@ parabola with a Gaussian); ``sigma`` is measured per sphere from the second
 moment of the edge profiles and the shift undone with the silhouette's mean
 curvature, so the rim is unbiased for any blur.
 
-Everything after OpenCV's float32 filters (which pick the edge pixels) runs in one compiled
-kernel: the band round the silhouette, the edge pixels, the window sums, the levels' running
-median along the rim, the partial-area fit and the blur correction. For integer images every
-window sum is exact, so the points do not depend on the order of summation.
+The gradient that picks the edge pixels is OpenCV's 5x5 Sobel (a derivative of binomial
+smoothing, sigma about 1 px). Everything after it runs in one compiled kernel: the band round the
+silhouette, the edge pixels, the window sums, the levels' running median along the rim, the
+partial-area fit and the blur correction. For integer images the gradient and every window sum
+are exact integers, so the points depend neither on the order of summation nor on where the
+region lies in the image.
 
 References
 ----------
@@ -79,8 +81,8 @@ _SMOOTH_HALF = 15
 # The number of set bits of each byte, and where its j-th set bit is (for the running median).
 _BYTE_COUNT = np.array([bin(b).count("1") for b in range(256)], dtype=np.int64)
 _BYTE_SELECT = np.array([([i for i in range(8) if b >> i & 1] + [0] * 8)[:8] for b in range(256)], dtype=np.int64)
-# Image types whose values float32 holds exactly (the window sums are then exact, as in float64).
-_EXACT_IN_FLOAT32 = (np.uint8, np.int8, np.uint16, np.int16)
+# Image types OpenCV's Sobel reads as they are: its float32 results are then exact integers.
+_INTEGER_TYPES = (np.uint8, np.uint16, np.int16)
 
 
 @functools.lru_cache(maxsize=64)
@@ -131,22 +133,22 @@ def rim_edges(image: np.ndarray, blob: Blob, *, max_blur_sigma_px: float = 1.5,
     if bw == 0 or vx0 >= vx1 or vy0 >= vy1:
         return EdgePoints(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
     roi = image[f0:f1, e0:e1]
-    # The gradient only picks the edge pixels (the sub-pixel edge comes from the raw values): float32.
-    # OpenCV's float32 results depend on a pixel's place in the region's rows, so the region must be
-    # exactly this one for the same pixels to be picked.
-    roi32 = roi.astype(np.float32)
-    smooth = cv2.GaussianBlur(roi32, (0, 0), 1.0)
-    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3)
-    mag = cv2.magnitude(gx, gy)
-    values = roi32 if roi.dtype.type in _EXACT_IN_FLOAT32 else roi.astype(np.float64)
+    # The gradient only picks the edge pixels (the sub-pixel edge comes from the raw values).
+    if roi.dtype.type in _INTEGER_TYPES:
+        values = np.ascontiguousarray(roi)
+        source = values
+    else:
+        values = roi.astype(np.float64)
+        source = values.astype(np.float32)
+    gx = cv2.Sobel(source, cv2.CV_32F, 1, 0, ksize=5)
+    gy = cv2.Sobel(source, cv2.CV_32F, 0, 1, ksize=5)
     r1, c1 = r0 + blob.mask.shape[0], c0 + blob.mask.shape[1]
     # Edge pixels lie inside the box and not within ``pad`` of the image border (region coordinates).
     limits = np.array([max(r0, pad) - f0, min(r1, height - pad) - f0,
                        max(c0, pad) - e0, min(c1, width - pad) - e0])
     contrast = abs(blob.inside_level - blob.outside_level)
     points, normals, step, curvature = _rim_kernel(
-        values, mag, gx, gy, mask, np.array([vx0, vy0, vx1 - vx0, vy1 - vy0]), r0 - f0, c0 - e0, _BAND_ROW_HALF,
+        values, gx, gy, mask, np.array([vx0, vy0, vx1 - vx0, vy1 - vy0]), r0 - f0, c0 - e0, _BAND_ROW_HALF,
         limits, m, float(e0), float(f0), float(blob.centre_px[0]), float(blob.centre_px[1]),
         float(blob.inside_level), min_contrast_fraction * contrast, 2.0 * max(blob.radius_px, 1.0))
     return EdgePoints(points, normals, step, curvature)
@@ -180,16 +182,16 @@ def _mask_bbox(mask):
 
 
 @numba.njit(cache=True, nogil=True)
-def _rim_kernel(values, mag, gx, gy, mask, bbox, row0, col0, row_half, limits, m, e0, f0, cx, cy,
+def _rim_kernel(values, gx, gy, mask, bbox, row0, col0, row_half, limits, m, e0, f0, cx, cy,
                 inside_level, min_step, shift_scale):
     """`rim_edges` after the filters, on the region (H, W) around the blob.
 
     Parameters
     ----------
-    values : ndarray, shape (H, W), float32 or float64
-        The region's pixel values.
-    mag, gx, gy : ndarray, shape (H, W), float32
-        Gradient magnitude and components (OpenCV's, on the smoothed region).
+    values : ndarray, shape (H, W), C-contiguous
+        The region's pixel values: integers, or float64.
+    gx, gy : ndarray, shape (H, W), float32
+        Gradient components (OpenCV's 5x5 Sobel of the region).
     mask : ndarray, shape (h, w), uint8
         The blob's silhouette; its row i, column j is region pixel (i + row0, j + col0).
     bbox : ndarray, shape (4,), int
@@ -216,10 +218,10 @@ def _rim_kernel(values, mag, gx, gy, mask, bbox, row0, col0, row_half, limits, m
     -------
     points (K, 2), normals (K, 2), step (K,), curvature (K,), float64
     """
-    height, width = mag.shape
+    height, width = gx.shape
     ptr, run_lo, run_hi = _mask_runs(mask, bbox[0], bbox[1], bbox[2], bbox[3], row0, col0, height)
     span_row, span_lo, span_hi = _band_spans(ptr, run_lo, run_hi, width, row_half)
-    along, across, n_v = _edge_pixels(mag, gx, gy, span_row, span_lo, span_hi, limits)
+    along, across, n_v = _edge_pixels(gx, gy, span_row, span_lo, span_hi, limits)
     if along.size == 0:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0)
     sums, level_a, level_b, spread, angle = _windows(values, along, across, n_v, m, e0, f0, cx, cy)
@@ -228,31 +230,26 @@ def _rim_kernel(values, mag, gx, gy, mask, bbox, row0, col0, row_half, limits, m
 
 
 @numba.njit(cache=True, nogil=True)
-def _edge_pixels(mag, gx, gy, span_row, span_lo, span_hi, limits):
+def _edge_pixels(gx, gy, span_row, span_lo, span_hi, limits):
     """The band's edge pixels: strong, inside ``limits`` (rows [lo, hi), columns [lo, hi)), and a
     maximum of the gradient along its dominant axis (rows where |gy| >= |gx|, else columns).
 
     Returns the row-wise picks in row-major order, then the column-wise ones in column-major order
     (as on the transposed region): ``along``/``across`` index the window's axis and the lines across
     it, so for the column-wise picks (from ``n_rowwise`` on) they are the pixel's column and row."""
-    width = mag.shape[1]
+    width = gx.shape[1]
     n_spans = span_row.size
     n_band = 0
-    peak = np.float32(0.0)  # magnitudes are never negative
-    p1 = p2 = p3 = peak
+    # Squared magnitudes in float64: exact for the integer gradients of integer images.
+    peak = 0.0
     for s in range(n_spans):
-        seg = mag[span_row[s], span_lo[s]:span_hi[s]]
-        # Four running maxima side by side (the order of a maximum does not matter).
-        x = 0
-        while x + 4 <= seg.size:
-            peak, p1, p2, p3 = max(peak, seg[x]), max(p1, seg[x + 1]), max(p2, seg[x + 2]), max(p3, seg[x + 3])
-            x += 4
-        for x in range(x, seg.size):
-            peak = max(peak, seg[x])
-        n_band += seg.size
-    peak = max(max(peak, p1), max(p2, p3))
-    # A relative threshold on the band's own maximum is independent of the Sobel scale.
-    threshold = np.float32(0.25) * peak
+        y = span_row[s]
+        for x in range(span_lo[s], span_hi[s]):
+            peak = max(peak, _square(gx, gy, y, x))
+        n_band += span_hi[s] - span_lo[s]
+    # A relative threshold on the band's own maximum (a quarter of the magnitude) is independent
+    # of the Sobel scale.
+    threshold = 0.0625 * peak
     lo_r, hi_r, lo_c, hi_c = limits[0], limits[1], limits[2], limits[3]
     v_row = np.empty(n_band, np.int64)
     v_col = np.empty(n_band, np.int64)
@@ -264,18 +261,17 @@ def _edge_pixels(mag, gx, gy, span_row, span_lo, span_hi, limits):
         y = span_row[s]
         if y < lo_r or y >= hi_r:
             continue
-        up, here, down = mag[y - 1], mag[y], mag[y + 1]
         row_gx, row_gy = gx[y], gy[y]
         for x in range(max(span_lo[s], lo_c), min(span_hi[s], hi_c)):
-            mm = here[x]
+            mm = _square(gx, gy, y, x)
             if not mm > threshold:
                 continue
             if abs(row_gy[x]) >= abs(row_gx[x]):
-                if mm >= up[x] and mm > down[x]:
+                if mm >= _square(gx, gy, y - 1, x) and mm > _square(gx, gy, y + 1, x):
                     v_row[n_v] = y
                     v_col[n_v] = x
                     n_v += 1
-            elif mm >= here[x - 1] and mm > here[x + 1]:
+            elif mm >= _square(gx, gy, y, x - 1) and mm > _square(gx, gy, y, x + 1):
                 h_row[n_h] = y
                 h_col[n_h] = x
                 n_h += 1
@@ -296,6 +292,12 @@ def _edge_pixels(mag, gx, gy, span_row, span_lo, span_hi, limits):
         along[k] = h_col[i]
         across[k] = h_row[i]
     return along, across, n_v
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _square(gx, gy, y, x):
+    a, b = float(gx[y, x]), float(gy[y, x])
+    return a * a + b * b
 
 
 @numba.njit(cache=True, nogil=True)

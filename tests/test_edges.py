@@ -201,17 +201,19 @@ def _reference_rim_edges(image, blob, max_blur_sigma_px=1.5, min_contrast_fracti
     ya, yb, xa, xb = max(f0, r0), min(f1, r1), max(e0, c0), min(e1, c1)
     mask[ya - f0:yb - f0, xa - e0:xb - e0] = blob.mask[ya - r0:yb - r0, xa - c0:xb - c0]
     band = cv2.subtract(cv2.dilate(mask, _BAND_KERNEL), cv2.erode(mask, _BAND_KERNEL))
-    smooth = cv2.GaussianBlur(roi.astype(np.float32), (0, 0), 1.0)
-    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3)
-    mag = cv2.magnitude(gx, gy)
+    raw = image[f0:f1, e0:e1]
+    source = raw if raw.dtype in (np.uint8, np.uint16, np.int16) else raw.astype(np.float32)
+    gx = cv2.Sobel(source, cv2.CV_32F, 1, 0, ksize=5)
+    gy = cv2.Sobel(source, cv2.CV_32F, 0, 1, ksize=5)
+    # Squared magnitudes, as the kernel compares them.
+    mag = gx.astype(np.float64) ** 2 + gy.astype(np.float64) ** 2
     band_rows, band_cols = np.nonzero(band)
     if band_rows.size == 0:
         return empty
     band_mag = mag[band_rows, band_cols]
     lo_r, hi_r = max(r0, pad) - f0, min(r1, height - pad) - f0
     lo_c, hi_c = max(c0, pad) - e0, min(c1, width - pad) - e0
-    ok = ((band_mag > 0.25 * band_mag.max()) & (band_rows >= lo_r) & (band_rows < hi_r)
+    ok = ((band_mag > 0.0625 * band_mag.max()) & (band_rows >= lo_r) & (band_rows < hi_r)
           & (band_cols >= lo_c) & (band_cols < hi_c))
     rr, cc, mm = band_rows[ok], band_cols[ok], band_mag[ok]
     vertical = np.abs(gy[rr, cc]) >= np.abs(gx[rr, cc])
