@@ -386,8 +386,8 @@ def guess_region(image: np.ndarray, box: tuple[int, int, int, int], polarity: Li
     x, y = float(near_px[0]), float(near_px[1])
     if c1 - c0 >= 3 and r1 - r0 >= 3 and math.isfinite(x) and math.isfinite(y):
         u, v = int(round(x)) - c0, int(round(y)) - r0
-        if 0 <= u < c1 - c0 and 0 <= v < r1 - r0:
-            threshold = 0.5 * (levels[0] + levels[1])
+        threshold = 0.5 * (levels[0] + levels[1])
+        if 0 <= u < c1 - c0 and 0 <= v < r1 - r0 and math.isfinite(threshold):
             bright = polarity == "bright"
             # The threshold of `_silhouettes`, as an integer: beyond it means > for bright, <= for dark.
             level = math.floor(threshold) if bright else math.ceil(threshold) - 1
@@ -442,6 +442,7 @@ def _trace_extent(roi, level, bright, u, v):
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _beyond(value, level, bright):
+    """Whether a pixel value is on the silhouette's side of an integer ``level``."""
     return value > level if bright else value <= level
 
 

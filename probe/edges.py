@@ -296,6 +296,7 @@ def _edge_pixels(gx, gy, span_row, span_lo, span_hi, limits):
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _square(gx, gy, y, x):
+    """The squared gradient magnitude at pixel (x, y), float64."""
     a, b = float(gx[y, x]), float(gy[y, x])
     return a * a + b * b
 
