@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from typing import Callable, Literal, Sequence
 
 import cv2
+import numba
 import numpy as np
 
 from calibration.camera import Camera
@@ -43,7 +44,6 @@ from probe.detect import Blob, Workspace, blob_in_box, box_around, guess_region
 from probe.locate import ImageResult, Rejected, SphereImage, locate_blobs, locate_in_image
 from probe.pose import (Candidate, PoseOptions, ProbePose, _apply, fit_rigid, pose_from_assignment, pose_from_views,
                         sphere_pair)
-from probe.render import cone_rims
 from probe.views import SPIN_S, ViewProcess, ViewProcessError
 
 log = logging.getLogger(__name__)
@@ -448,29 +448,17 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
     if given, is asked between spheres whether to give the view up; then None is returned.
     """
     t0 = time.perf_counter()
-    radii = 0.5 * probe.sphere_diameters_mm
     centres_cam = camera.to_cam(_apply(predicted, probe.sphere_centres_probe_mm))
-    dist = np.sqrt((centres_cam * centres_cam).sum(axis=1))
-    ahead = centres_cam[:, 2] > 1.5 * radii
     # Predicted silhouettes: the images of rays around each predicted tangent cone.
-    axes = centres_cam / dist[:, None]
-    halves = np.arcsin(np.minimum(radii / dist, 1.0))
-    cones = [(axes[j], float(halves[j])) for j in range(len(radii))]
-    rims = np.vstack([cone_rims(axes, halves, _RIM_SAMPLES).reshape(-1, 3), axes])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        px_all = camera.normalised_to_pixels(rims[:, :2] / rims[:, 2:3])
-    rim_px = px_all[:-len(radii)].reshape(len(radii), _RIM_SAMPLES, 2)
-    centre_px = px_all[-len(radii):]
+    axes, halves, xy, ahead = _predicted_cones(centres_cam, 0.5 * probe.sphere_diameters_mm, _RIM_SAMPLES)
+    cones = [(axes[j], float(halves[j])) for j in range(len(halves))]
+    px_all = camera.normalised_to_pixels(xy)
+    n = len(halves)
+    centre_px = px_all[-n:]
+    lows, highs, usable, centre_ok = (a.tolist() for a in _predicted_extents(px_all, ahead, _RIM_SAMPLES))
+    centres = centre_px.tolist()
     polarities = {j: polarity for j, (_, _, polarity, _) in last.items()}
     default = max(set(polarities.values()), key=list(polarities.values()).count) if polarities else "bright"
-    n = len(radii)
-    finite = np.isfinite(rim_px).all(axis=(1, 2))
-    # Beyond the lens model's fold (not finite), behind the camera: not in the image.
-    usable = (ahead & finite & (rims[:-n, 2].reshape(n, _RIM_SAMPLES).min(axis=1) > 0)).tolist()
-    safe = np.where(finite[:, None, None], rim_px, 0.0)
-    lows, highs = np.floor(safe.min(axis=1)).astype(int).tolist(), np.ceil(safe.max(axis=1)).astype(int).tolist()
-    centres = centre_px.tolist()
-    centre_ok = np.isfinite(centre_px).all(axis=1).tolist()
     starts: dict[int, tuple] = {}
     for j in range(n):
         if until is not None and until():
@@ -530,6 +518,71 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
         if len(js) > 1:
             shared.append(tuple(js))
     return _ViewResult(found, frozenset(missing), tuple(shared), 1e3 * (time.perf_counter() - t0))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _predicted_cones(centres_cam, radii, count):
+    """The tangent cone of each predicted sphere (centres (S, 3) mm, camera frame; radii (S,) mm):
+    unit axes (S, 3), half-angles (S,) rad, the normalised image points (S count + S, 2) of
+    ``count`` rays evenly round each cone (as `probe.render.cone_rims` places them) and then of
+    each axis, and whether the sphere and all its rays lie ahead of the camera (S,)."""
+    n = centres_cam.shape[0]
+    axes = np.empty((n, 3))
+    halves = np.empty(n)
+    xy = np.empty((n * count + n, 2))
+    ahead = np.empty(n, np.bool_)
+    for s in range(n):
+        c0, c1, c2 = centres_cam[s, 0], centres_cam[s, 1], centres_cam[s, 2]
+        dist = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        a0, a1, a2 = c0 / dist, c1 / dist, c2 / dist
+        half = math.asin(min(radii[s] / dist, 1.0))
+        axes[s, 0], axes[s, 1], axes[s, 2] = a0, a1, a2
+        halves[s] = half
+        if abs(a0) >= 0.9:
+            e0, e1, e2 = -a2, 0.0, a0
+        else:
+            e0, e1, e2 = 0.0, a2, -a1
+        norm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        e0, e1, e2 = e0 / norm, e1 / norm, e2 / norm
+        f0, f1, f2 = a1 * e2 - a2 * e1, a2 * e0 - a0 * e2, a0 * e1 - a1 * e0
+        cos_h, sin_h = math.cos(half), math.sin(half)
+        forward = c2 > 1.5 * radii[s]
+        for k in range(count):
+            phi = 2.0 * math.pi * k / count
+            cp, sp = math.cos(phi), math.sin(phi)
+            r0 = cos_h * a0 + sin_h * (cp * e0 + sp * f0)
+            r1 = cos_h * a1 + sin_h * (cp * e1 + sp * f1)
+            r2 = cos_h * a2 + sin_h * (cp * e2 + sp * f2)
+            forward = forward and r2 > 0
+            xy[s * count + k, 0], xy[s * count + k, 1] = r0 / r2, r1 / r2
+        ahead[s] = forward
+        xy[n * count + s, 0], xy[n * count + s, 1] = a0 / a2, a1 / a2
+    return axes, halves, xy, ahead
+
+
+@numba.njit(cache=True, nogil=True)
+def _predicted_extents(px, ahead, count):
+    """From the pixels of `_predicted_cones`' points: each silhouette's least and greatest pixel
+    (S, 2) int (0 where not all finite), whether it is usable (ahead, and every point finite, i.e.
+    not beyond the lens model's fold) and whether its centre image is finite (S,)."""
+    n = ahead.size
+    lows = np.zeros((n, 2), np.int64)
+    highs = np.zeros((n, 2), np.int64)
+    usable = np.empty(n, np.bool_)
+    centre_ok = np.empty(n, np.bool_)
+    for s in range(n):
+        lo0, lo1, hi0, hi1 = np.inf, np.inf, -np.inf, -np.inf
+        finite = True
+        for k in range(s * count, (s + 1) * count):
+            x, y = px[k, 0], px[k, 1]
+            finite = finite and math.isfinite(x) and math.isfinite(y)
+            lo0, lo1, hi0, hi1 = min(lo0, x), min(lo1, y), max(hi0, x), max(hi1, y)
+        if finite:
+            lows[s, 0], lows[s, 1] = math.floor(lo0), math.floor(lo1)
+            highs[s, 0], highs[s, 1] = math.ceil(hi0), math.ceil(hi1)
+        usable[s] = ahead[s] and finite
+        centre_ok[s] = math.isfinite(px[n * count + s, 0]) and math.isfinite(px[n * count + s, 1])
+    return lows, highs, usable, centre_ok
 
 
 def _rigid_inverse(a_from_b: np.ndarray) -> np.ndarray:

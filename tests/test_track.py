@@ -23,8 +23,8 @@ from measure.simulate import path_poses, probe_spheres
 from probe.centre import fit_cone_robust
 from probe.detect import blob_in_box, find_blobs
 from probe.pose import track_frame
-from probe.render import Occluder, RenderSettings, render_rig
-from probe.track import ProbeTracker, track_view
+from probe.render import Occluder, RenderSettings, cone_rims, render_rig
+from probe.track import ProbeTracker, _predicted_cones, _predicted_extents, track_view
 
 PROBE = load_probe(REPO / "configs" / "probe.toml")
 RIG = make_rig()
@@ -305,3 +305,27 @@ def test_bench_bad_resolution_is_one_line(capsys):
     assert main(["bench", "--resolutions", "big"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "WIDTHxHEIGHT" in err[0]
+
+
+def test_predicted_silhouettes_are_the_cones_rims():
+    """The compiled prediction of each sphere's silhouette against its plain definition: rays
+    round the tangent cone (`cone_rims`), their pixels' bounds, and a sphere behind the camera or
+    straddling it left out."""
+    camera = make_rig().cameras[0]
+    centres = np.array([[30.0, -20.0, 400.0], [-150.0, 90.0, 300.0], [0.0, 0.0, -200.0], [5.0, 0.0, 6.0]])
+    radii = np.array([6.0, 10.0, 6.0, 6.0])
+    axes, halves, xy, ahead = _predicted_cones(centres, radii, 32)
+    dist = np.linalg.norm(centres, axis=1)
+    np.testing.assert_allclose(axes, centres / dist[:, None], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(halves, np.arcsin(np.minimum(radii / dist, 1.0)), rtol=0, atol=1e-15)
+    rims = cone_rims(axes, halves, 32)
+    np.testing.assert_allclose(xy[:-4], (rims[..., :2] / rims[..., 2:]).reshape(-1, 2), rtol=1e-12, atol=1e-12)
+    assert ahead.tolist() == [True, True, False, False]
+    px = camera.normalised_to_pixels(xy)
+    lows, highs, usable, centre_ok = _predicted_extents(px, ahead, 32)
+    rim_px = px[:-4].reshape(4, 32, 2)
+    for s in range(2):
+        assert lows[s].tolist() == np.floor(rim_px[s].min(axis=0)).astype(int).tolist()
+        assert highs[s].tolist() == np.ceil(rim_px[s].max(axis=0)).astype(int).tolist()
+    assert usable.tolist() == [True, True, False, False]
+    assert centre_ok[:2].all()
