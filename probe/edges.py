@@ -83,6 +83,8 @@ _BYTE_COUNT = np.array([bin(b).count("1") for b in range(256)], dtype=np.int64)
 _BYTE_SELECT = np.array([([i for i in range(8) if b >> i & 1] + [0] * 8)[:8] for b in range(256)], dtype=np.int64)
 # Image types OpenCV's Sobel reads as they are: its float32 results are then exact integers.
 _INTEGER_TYPES = (np.uint8, np.uint16, np.int16)
+# For 8-bit pixels the 5x5 Sobel stays within +-255 * 48, so 16-bit integers hold it, in under
+# half the float32 filter's time.
 
 
 @functools.lru_cache(maxsize=64)
@@ -140,8 +142,9 @@ def rim_edges(image: np.ndarray, blob: Blob, *, max_blur_sigma_px: float = 1.5,
     else:
         values = roi.astype(np.float64)
         source = values.astype(np.float32)
-    gx = cv2.Sobel(source, cv2.CV_32F, 1, 0, ksize=5)
-    gy = cv2.Sobel(source, cv2.CV_32F, 0, 1, ksize=5)
+    depth = cv2.CV_16S if source.dtype == np.uint8 else cv2.CV_32F
+    gx = cv2.Sobel(source, depth, 1, 0, ksize=5)
+    gy = cv2.Sobel(source, depth, 0, 1, ksize=5)
     r1, c1 = r0 + blob.mask.shape[0], c0 + blob.mask.shape[1]
     # Edge pixels lie inside the box and not within ``pad`` of the image border (region coordinates).
     limits = np.array([max(r0, pad) - f0, min(r1, height - pad) - f0,
@@ -190,7 +193,7 @@ def _rim_kernel(values, gx, gy, mask, bbox, row0, col0, row_half, limits, m, e0,
     ----------
     values : ndarray, shape (H, W), C-contiguous
         The region's pixel values: integers, or float64.
-    gx, gy : ndarray, shape (H, W), float32
+    gx, gy : ndarray, shape (H, W), int16 or float32
         Gradient components (OpenCV's 5x5 Sobel of the region).
     mask : ndarray, shape (h, w), uint8
         The blob's silhouette; its row i, column j is region pixel (i + row0, j + col0).
