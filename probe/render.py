@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
 import cv2
+import numba
 import numpy as np
 
 from calibration.camera import Camera
@@ -131,18 +132,31 @@ def rim_rays(axis: np.ndarray, half_angle_rad: float, count: int) -> np.ndarray:
     return cone_rims(np.asarray(axis, dtype=np.float64)[None], np.array([half_angle_rad], dtype=np.float64), count)[0]
 
 
+@numba.njit(cache=True, nogil=True)
 def cone_rims(axes: np.ndarray, halves: np.ndarray, count: int) -> np.ndarray:
-    """Unit rays (S, count, 3) evenly around each of S cones (unit axes (S, 3), half-angles (S,) rad)."""
-    a0, a1, a2 = axes.T
-    # e1 = axis x helper, with helper x (or y near the x axis); e2 = axis x e1 (np.cross costs more).
-    near_x = np.abs(a0) >= 0.9
-    zero = np.zeros_like(a0)
-    e1 = np.where(near_x[:, None], np.column_stack([-a2, zero, a0]), np.column_stack([zero, a2, -a1]))
-    e1 /= np.sqrt(np.einsum("ij,ij->i", e1, e1))[:, None]
-    e2 = np.column_stack([a1 * e1[:, 2] - a2 * e1[:, 1], a2 * e1[:, 0] - a0 * e1[:, 2], a0 * e1[:, 1] - a1 * e1[:, 0]])
-    phi = np.linspace(0, 2 * np.pi, count, endpoint=False)
-    around = np.cos(phi)[None, :, None] * e1[:, None] + np.sin(phi)[None, :, None] * e2[:, None]
-    return np.cos(halves)[:, None, None] * axes[:, None] + np.sin(halves)[:, None, None] * around
+    """Unit rays (S, count, 3) evenly around each of S cones (unit axes (S, 3), half-angles (S,) rad).
+
+    Compiled, so that the tracker's prediction (`probe.track._predicted_cones`) places its rays
+    with this same code."""
+    out = np.empty((axes.shape[0], count, 3))
+    for s in range(axes.shape[0]):
+        a0, a1, a2 = axes[s, 0], axes[s, 1], axes[s, 2]
+        # e1 = axis x helper, with helper x (or y near the x axis); e2 = axis x e1.
+        if abs(a0) >= 0.9:
+            e0, e1, e2 = -a2, 0.0, a0
+        else:
+            e0, e1, e2 = 0.0, a2, -a1
+        norm = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        e0, e1, e2 = e0 / norm, e1 / norm, e2 / norm
+        f0, f1, f2 = a1 * e2 - a2 * e1, a2 * e0 - a0 * e2, a0 * e1 - a1 * e0
+        cos_h, sin_h = np.cos(halves[s]), np.sin(halves[s])
+        for k in range(count):
+            phi = 2.0 * np.pi * k / count
+            cp, sp = np.cos(phi), np.sin(phi)
+            out[s, k, 0] = cos_h * a0 + sin_h * (cp * e0 + sp * f0)
+            out[s, k, 1] = cos_h * a1 + sin_h * (cp * e1 + sp * f1)
+            out[s, k, 2] = cos_h * a2 + sin_h * (cp * e2 + sp * f2)
+    return out
 
 
 def sphere_truth(camera: Camera, sphere: Sphere) -> SphereTruth:

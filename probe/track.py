@@ -44,6 +44,7 @@ from probe.detect import Blob, Workspace, blob_in_box, box_around, guess_region
 from probe.locate import ImageResult, Rejected, SphereImage, locate_blobs, locate_in_image
 from probe.pose import (Candidate, PoseOptions, ProbePose, _apply, fit_rigid, pose_from_assignment, pose_from_views,
                         sphere_pair)
+from probe.render import cone_rims
 from probe.views import SPIN_S, ViewProcess, ViewProcessError
 
 log = logging.getLogger(__name__)
@@ -524,39 +525,27 @@ def track_view(camera: Camera, probe: ProbeGeometry, min_radius_px: float, image
 def _predicted_cones(centres_cam, radii, count):
     """The tangent cone of each predicted sphere (centres (S, 3) mm, camera frame; radii (S,) mm):
     unit axes (S, 3), half-angles (S,) rad, the normalised image points (S count + S, 2) of
-    ``count`` rays evenly round each cone (as `probe.render.cone_rims` places them) and then of
-    each axis, and whether the sphere and all its rays lie ahead of the camera (S,)."""
+    ``count`` rays evenly round each cone (`probe.render.cone_rims`) and then of each axis, and
+    whether the sphere and all its rays lie ahead of the camera (S,)."""
     n = centres_cam.shape[0]
     axes = np.empty((n, 3))
     halves = np.empty(n)
+    for s in range(n):
+        dist = math.sqrt(centres_cam[s, 0] ** 2 + centres_cam[s, 1] ** 2 + centres_cam[s, 2] ** 2)
+        for i in range(3):
+            axes[s, i] = centres_cam[s, i] / dist
+        halves[s] = math.asin(min(radii[s] / dist, 1.0))
+    rims = cone_rims(axes, halves, count)
     xy = np.empty((n * count + n, 2))
     ahead = np.empty(n, np.bool_)
     for s in range(n):
-        c0, c1, c2 = centres_cam[s, 0], centres_cam[s, 1], centres_cam[s, 2]
-        dist = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-        a0, a1, a2 = c0 / dist, c1 / dist, c2 / dist
-        half = math.asin(min(radii[s] / dist, 1.0))
-        axes[s, 0], axes[s, 1], axes[s, 2] = a0, a1, a2
-        halves[s] = half
-        if abs(a0) >= 0.9:
-            e0, e1, e2 = -a2, 0.0, a0
-        else:
-            e0, e1, e2 = 0.0, a2, -a1
-        norm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-        e0, e1, e2 = e0 / norm, e1 / norm, e2 / norm
-        f0, f1, f2 = a1 * e2 - a2 * e1, a2 * e0 - a0 * e2, a0 * e1 - a1 * e0
-        cos_h, sin_h = math.cos(half), math.sin(half)
-        forward = c2 > 1.5 * radii[s]
+        forward = centres_cam[s, 2] > 1.5 * radii[s]
         for k in range(count):
-            phi = 2.0 * math.pi * k / count
-            cp, sp = math.cos(phi), math.sin(phi)
-            r0 = cos_h * a0 + sin_h * (cp * e0 + sp * f0)
-            r1 = cos_h * a1 + sin_h * (cp * e1 + sp * f1)
-            r2 = cos_h * a2 + sin_h * (cp * e2 + sp * f2)
-            forward = forward and r2 > 0
-            xy[s * count + k, 0], xy[s * count + k, 1] = r0 / r2, r1 / r2
+            r = rims[s, k]
+            forward = forward and r[2] > 0
+            xy[s * count + k, 0], xy[s * count + k, 1] = r[0] / r[2], r[1] / r[2]
         ahead[s] = forward
-        xy[n * count + s, 0], xy[n * count + s, 1] = a0 / a2, a1 / a2
+        xy[n * count + s, 0], xy[n * count + s, 1] = axes[s, 0] / axes[s, 2], axes[s, 1] / axes[s, 2]
     return axes, halves, xy, ahead
 
 
