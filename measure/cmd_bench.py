@@ -43,6 +43,7 @@ from calibration.probe_file import ProbeGeometry, load_probe
 from calibration.rig import Rig, load_rig
 from measure.baseline import baseline_frame
 from measure.errors import UserError
+from measure.jitter import machine_jitter
 from measure.simulate import path_poses, render_probe
 from probe.render import RenderSettings
 from probe.shared import shared_empty
@@ -64,8 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--frames", type=int, default=40, metavar="N",
                    help="distinct frames rendered along one lap of the path (default 40)")
-    p.add_argument("--tracked", type=int, default=300, metavar="N",
-                   help="tracked frames timed per resolution, cycling through the lap (default 300)")
+    p.add_argument("--tracked", type=int, default=2000, metavar="N",
+                   help="tracked frames timed per resolution, cycling through the lap (default 2000, so that "
+                        "the p99 is the 20th slowest frame, not one of a few)")
     p.add_argument("--resolutions", default=RESOLUTIONS, metavar="WxH,...",
                    help=f"stereo image sizes (default {RESOLUTIONS})")
     p.add_argument("--rig", help="rig file whose cameras are scaled to each size (default: configs/rig.toml)")
@@ -130,26 +132,6 @@ def _machine() -> dict:
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "opencv": cv2.__version__,
             "numpy": np.__version__, "load_average": [round(x, 2) for x in os.getloadavg()],
             "jitter": machine_jitter()}
-
-
-def machine_jitter(runs: int = 300) -> dict:
-    """Median, 99th percentile and worst wall time, ms, of one fixed single-threaded workload of
-    about a target frame's length (ten 8-bit histograms of 1 MP) run again and again: what the
-    machine alone does to a p99."""
-    image = np.random.default_rng(0).integers(0, 256, size=(1000, 1000), dtype=np.uint8)
-    previous = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    ms = []
-    try:
-        for _ in range(runs):
-            t0 = time.perf_counter()
-            for _ in range(10):
-                cv2.calcHist([image], [0], None, [256], [0, 256])
-            ms.append(1e3 * (time.perf_counter() - t0))
-    finally:
-        cv2.setNumThreads(previous)
-    return {"workload": "10 x calcHist of 1000x1000 uint8, one thread", "median_ms": float(np.median(ms)),
-            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(max(ms))}
 
 
 def steal_ms() -> float | None:
@@ -390,9 +372,13 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(_json_safe(out)))
         return 0
     jitter = machine["jitter"]
+    both = jitter.get("all_cores")
+    on_all = (f"; on all {both['cores']} cores at once {both['median_ms']:.2f} ms median, {both['p99_ms']:.2f} ms "
+              f"p99, {both['max_ms']:.2f} ms at worst" if both else "")
     print(f"machine: {machine['cpu']}, {machine['cores']} cores, load average {machine['load_average']} "
           f"before, {out['machine']['load_average_after']} after; a fixed one-thread workload takes "
-          f"{jitter['median_ms']:.2f} ms median, {jitter['p99_ms']:.2f} ms p99, {jitter['max_ms']:.2f} ms at worst")
+          f"{jitter['median_ms']:.2f} ms median, {jitter['p99_ms']:.2f} ms p99, {jitter['max_ms']:.2f} ms at worst "
+          f"alone{on_all}")
     print(f"{'resolution':>11s} {'method':>9s} {'median ms':>10s} {'p99 ms':>8s} {'tip RMS mm':>11s} {'frames':>7s}")
     for c in cases:
         note = (f"  ({100 * c['tracked_share']:.0f} % tracked, {100 * c['hedged_share']:.0f} % hedged)"

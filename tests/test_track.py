@@ -279,6 +279,12 @@ def test_bench_json_has_the_documented_fields(capsys):
         assert case["median_ms"] > 0 and case["p99_ms"] >= case["median_ms"]
     assert out["speedup_tracked_vs_baseline"] > 0
     assert out["machine"]["cores"] >= 1
+    jitter = out["machine"]["jitter"]
+    assert jitter["runs"] > 0 and jitter["max_ms"] >= jitter["p99_ms"] >= jitter["median_ms"] > 0
+    if out["machine"]["cores"] >= 2:
+        both = jitter["all_cores"]
+        assert both["cores"] == out["machine"]["cores"]
+        assert both["runs"] > 0 and both["max_ms"] >= both["p99_ms"] >= both["median_ms"] > 0
     extra = out["per_resolution"]["960x640"]
     assert extra["tracked_wall_s"] > 0
     # The hypervisor's share is known on Linux (/proc/stat), unknown elsewhere.
