@@ -374,6 +374,23 @@ def test_occluder_edge_is_not_a_second_sphere(small_camera, occluded):
     assert counts == [1] * len(images)
 
 
+@pytest.mark.parametrize("arc_deg", [40.0, 90.0])
+def test_sphere_at_the_edge_of_a_large_occluder(small_camera, arc_deg):
+    """An occluder 20 times the sphere's image in area, cutting its rim, makes one region with it
+    at the search's first level, and the sphere is a small part of that region: the search splits
+    the region at half its peak, where the sphere stands alone."""
+    truth = render_view(small_camera, [MID], settings=RenderSettings(noise_dn=0.0)).truths[0]
+    _, p0, n = arc_cutting_polygon(truth.centre_px, small_camera.focal_px * np.tan(truth.half_angle_rad),
+                                   arc_deg=arc_deg)
+    t = np.array([-n[1], n[0]])
+    poly = np.array([p0 - 500 * t, p0 + 500 * t, p0 + 500 * t + 400 * n, p0 - 500 * t + 400 * n])
+    for seed in range(3):
+        image = render_view(small_camera, [MID], occluders=[Occluder(poly)], rng=np.random.default_rng(seed)).image
+        result = locate_in_image(small_camera, image, method="best")
+        assert len(result.spheres) == 1
+        assert np.linalg.norm(result.spheres[0].centre_px - truth.centre_px) < RENDER_OCCLUDED_TOL_PX
+
+
 def test_image_without_sphere(small_camera):
     rendering = render_view(small_camera, [], rng=np.random.default_rng(3))
     found = locate_in_image(small_camera, rendering.image)
