@@ -373,7 +373,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     jitter = machine["jitter"]
     both = jitter.get("all_cores")
-    on_all = (f"; on all {both['cores']} cores at once {both['median_ms']:.2f} ms median, {both['p99_ms']:.2f} ms "
+    on_all = (f"; on {both['cores']} cores at once {both['median_ms']:.2f} ms median, {both['p99_ms']:.2f} ms "
               f"p99, {both['max_ms']:.2f} ms at worst" if both else "")
     print(f"machine: {machine['cpu']}, {machine['cores']} cores, load average {machine['load_average']} "
           f"before, {out['machine']['load_average_after']} after; a fixed one-thread workload takes "

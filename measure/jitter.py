@@ -1,7 +1,7 @@
 """What the machine alone does to a frame's time: one fixed workload timed again and again.
 
 The workload (ten 8-bit histograms of 1 MP, one thread, about 3 ms) does no I/O
-and allocates nothing, so the spread of its times is the machine's: other tasks,
+and allocates only its small results, so the spread of its times is the machine's: other tasks,
 and on a virtual machine the host stopping a virtual core. It is timed on one
 core with the others idle, then on every core at once, as the tracker keeps both
 cores of a 2-core machine busy. On the machine of docs/realtime.md a lone core was
@@ -11,13 +11,17 @@ of up to 8 ms: that is the floor under a two-core p99.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 import cv2
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 WORKLOAD = "10 x calcHist of 1000x1000 uint8, one thread"
 # Seconds the cores' workers have to be ready (a fresh interpreter with numpy and OpenCV).
@@ -72,13 +76,18 @@ def machine_jitter(runs: int = 300, all_core_s: float = 1.0) -> dict:
     cores = os.cpu_count() or 1
     if cores < 2 or all_core_s <= 0:
         return out
-    with ProcessPoolExecutor(max_workers=cores - 1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for f in [pool.submit(_ready) for _ in range(cores - 1)]:
-            f.result(timeout=START_TIMEOUT_S)
-        start = time.monotonic() + 0.2
-        others = [pool.submit(_from, start, all_core_s) for _ in range(cores - 1)]
-        ms = _from(start, all_core_s)
-        for f in others:
-            ms += f.result(timeout=START_TIMEOUT_S)
+    try:
+        with ProcessPoolExecutor(max_workers=cores - 1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            for f in [pool.submit(_ready) for _ in range(cores - 1)]:
+                f.result(timeout=START_TIMEOUT_S)
+            start = time.monotonic() + 0.2
+            others = [pool.submit(_from, start, all_core_s) for _ in range(cores - 1)]
+            ms = _from(start, all_core_s)
+            for f in others:
+                ms += f.result(timeout=START_TIMEOUT_S)
+    except (OSError, BrokenProcessPool, TimeoutError) as exc:
+        # A figure of the machine only: the bench goes on without it.
+        log.warning("the fixed workload could not run on every core at once: %s", exc)
+        return out
     out["all_cores"] = {"cores": cores, **_summary(ms)}
     return out
