@@ -31,20 +31,14 @@ from calibration.board_render import BoardSpec
 from calibration.cameras import (MODELS, CameraCalibration, CameraCalibrationError, calibrate_cameras,
                                  detect_board)
 from calibration.rig import write_rig
+from measure.argtypes import number
 from measure.errors import UserError
 from measure.images import read_image
 
 log = logging.getLogger(__name__)
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return value
+_positive_mm = number(float, "a number of mm")
 
 
 def _count(text: str) -> int:
@@ -71,9 +65,9 @@ def register(subparsers) -> None:
                         "charuco: squares per row")
     p.add_argument("--rows", type=_count, required=True,
                    help="chessboard: inner corners per column; charuco: squares per column")
-    p.add_argument("--square", type=_positive, required=True, metavar="MM",
+    p.add_argument("--square", type=_positive_mm, required=True, metavar="MM",
                    help="side of one square, mm (sets the unit of every length)")
-    p.add_argument("--marker", type=_positive, metavar="MM", help="charuco: side of one marker, mm")
+    p.add_argument("--marker", type=_positive_mm, metavar="MM", help="charuco: side of one marker, mm")
     p.add_argument("--dictionary", default="DICT_5X5_100", help="charuco: OpenCV dictionary (default DICT_5X5_100)")
     p.add_argument("--legacy-pattern", action="store_true",
                    help="charuco: board laid out as by OpenCV before 4.6 (or calib.io)")

@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from calibration.probe_file import load_probe, write_probe
 from calibration.probe_geometry import ProbeCalibrationError, calibrate_layout, observe_spheres
 from calibration.rig import load_rig
-from measure.errors import UserError
+from measure.errors import UserError, writable_file
 from measure.sources import SequenceSource
 
 
@@ -31,6 +28,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
+    writable_file(args.out, "--out")
     rig = load_rig(args.rig)
     nominal = load_probe(args.probe)
     source = SequenceSource(args.sequence, rig)

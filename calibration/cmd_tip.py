@@ -11,7 +11,6 @@ Examples
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -23,21 +22,12 @@ import numpy as np
 from calibration.poses import PoseSet, read_poses
 from calibration.probe_file import load_probe, write_tip
 from calibration.tip import DEFAULT_THRESHOLD_MM, METHODS, PivotError, TipCalibration, calibrate_tip
+from measure.argtypes import number
 from measure.errors import UserError
 
 log = logging.getLogger(__name__)
 
 WORST_SHOWN = 5
-
-
-def _positive_mm(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of mm, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number of mm, got {text!r}")
-    return value
 
 
 def register(subparsers) -> None:
@@ -61,7 +51,7 @@ def register(subparsers) -> None:
     p.add_argument("--method", choices=METHODS, default="robust",
                    help="robust: RANSAC then least squares on the inliers (default); "
                         "algebraic: one-step least squares; sphere: sphere fit to the probe origin")
-    p.add_argument("--threshold", type=_positive_mm, metavar="MM", default=None,
+    p.add_argument("--threshold", type=number(float, "a number of mm"), metavar="MM", default=None,
                    help=f"inlier distance for --method robust, mm (default {DEFAULT_THRESHOLD_MM:g})")
     p.add_argument("--probe", type=Path, metavar="PROBE.toml",
                    help="probe file: compare its tip with the calibrated one")

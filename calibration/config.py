@@ -26,6 +26,8 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: is a directory, not a TOML file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: not UTF-8 text (byte {exc.start})") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot be read: {exc.strerror}") from None
 
@@ -76,7 +78,7 @@ class Table:
         return value
 
     def number(self, key: str, default: Any = _REQUIRED, *,
-               positive: bool = False, minimum: float | None = None) -> float:
+               positive: bool = False, minimum: float | None = None, maximum: float | None = None) -> float:
         value = self._raw(key, default)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"expected a number, got {value!r}")
@@ -87,14 +89,19 @@ class Table:
             raise self.error(key, f"must be positive, got {value!r}")
         if minimum is not None and value < minimum:
             raise self.error(key, f"must be at least {minimum}, got {value!r}")
+        if maximum is not None and value > maximum:
+            raise self.error(key, f"must be at most {maximum:g}, got {value!r}")
         return value
 
-    def integer(self, key: str, default: Any = _REQUIRED, *, positive: bool = False) -> int:
+    def integer(self, key: str, default: Any = _REQUIRED, *, positive: bool = False,
+                maximum: int | None = None) -> int:
         value = self._raw(key, default)
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(key, f"expected a whole number, got {value!r}")
         if positive and value <= 0:
             raise self.error(key, f"must be positive, got {value!r}")
+        if maximum is not None and value > maximum:
+            raise self.error(key, f"must be at most {maximum}, got {value!r}")
         return value
 
     def vector(self, key: str, default: Any = _REQUIRED, *, length: int | tuple[int, ...] | None = None,

@@ -48,6 +48,8 @@ MIN_DISTANCE_GAP_MM = 1.0
 #: the roll about the line through the spheres is then not determined.
 MIN_SINGULAR_RATIO = 0.01
 MIN_SPHERES = 3
+#: Largest coordinate or diameter (mm) of a hand-held probe's file: past it, a typo.
+MAX_PROBE_MM = 1e4
 
 
 @dataclass(frozen=True, eq=False)
@@ -180,16 +182,22 @@ def check_probe(probe: ProbeGeometry, *, where: str = "probe",
     for i in range(n):
         if not np.all(np.isfinite(c[i])):
             raise ConfigError(f"{where}: sphere {i}: key 'position_mm': must be finite, got {c[i].tolist()}")
-        if not (math.isfinite(d[i]) and d[i] > 0):
-            raise ConfigError(f"{where}: sphere {i}: key 'diameter_mm': must be positive, got {d[i]!r}")
+        if np.abs(c[i]).max() > MAX_PROBE_MM:
+            raise ConfigError(f"{where}: sphere {i}: key 'position_mm': must be within {MAX_PROBE_MM:g} mm, "
+                              f"got {c[i].tolist()}")
+        if not (math.isfinite(d[i]) and 0 < d[i] <= MAX_PROBE_MM):
+            raise ConfigError(f"{where}: sphere {i}: key 'diameter_mm': must be positive and at most "
+                              f"{MAX_PROBE_MM:g} mm, got {d[i]!r}")
         if probe.sphere_uncertainty_mm is not None:
             u = probe.sphere_uncertainty_mm[i]
             if not (math.isfinite(u) and u >= 0):
                 raise ConfigError(f"{where}: sphere {i}: key 'uncertainty_mm': must be zero or positive, got {u!r}")
-    if not np.all(np.isfinite(probe.tip_probe_mm)):
-        raise ConfigError(f"{where} [tip]: key 'position_mm': must be finite, got {probe.tip_probe_mm.tolist()}")
-    if not (math.isfinite(probe.tip_diameter_mm) and probe.tip_diameter_mm > 0):
-        raise ConfigError(f"{where} [tip]: key 'diameter_mm': must be positive, got {probe.tip_diameter_mm!r}")
+    if not (np.all(np.isfinite(probe.tip_probe_mm)) and np.abs(probe.tip_probe_mm).max() <= MAX_PROBE_MM):
+        raise ConfigError(f"{where} [tip]: key 'position_mm': must be finite and within {MAX_PROBE_MM:g} mm, "
+                          f"got {probe.tip_probe_mm.tolist()}")
+    if not (math.isfinite(probe.tip_diameter_mm) and 0 < probe.tip_diameter_mm <= MAX_PROBE_MM):
+        raise ConfigError(f"{where} [tip]: key 'diameter_mm': must be positive and at most {MAX_PROBE_MM:g} mm, "
+                          f"got {probe.tip_diameter_mm!r}")
 
     sv = np.linalg.svd(c - c.mean(axis=0), compute_uv=False)
     ratio = sv[1] / sv[0] if sv[0] > 0 else 0.0
@@ -326,11 +334,17 @@ def format_probe(probe: ProbeGeometry) -> str:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot be written: {exc.strerror}") from None
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
         os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise ConfigError(f"{path}: cannot be written: {exc.strerror}") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -53,6 +53,9 @@ class Rig:
 
 def _camera_from_table(table: Table, index: int) -> Camera:
     name = table.str("name", f"camera{index}")
+    # Names become file and folder names (a render's images, a sequence's folders).
+    if name in ("", ".", "..") or any(c == "/" or not c.isprintable() for c in name):
+        raise table.error("name", f"must be a name a file can have (no / or control characters), got {name!r}")
     width = table.integer("width", positive=True)
     height = table.integer("height", positive=True)
     fx = table.number("fx", positive=True)

@@ -38,8 +38,16 @@ def _present(name: str):
         raise
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, its errors one line (the usage is what ``--help`` is for); sub-commands' parsers
+    are of this class too."""
+
+    def error(self, message: str):
+        self.exit(2, f"spherecmm: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="spherecmm",
         description="Hand-held spherical-probe optical CMM.",
     )
@@ -60,7 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, or a usage error already said in one line
+        return int(exc.code or 0)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",

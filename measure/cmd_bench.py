@@ -42,6 +42,7 @@ import numpy as np
 from calibration.probe_file import ProbeGeometry, load_probe
 from calibration.rig import Rig, load_rig
 from measure.baseline import baseline_frame
+from measure.argtypes import number, seed
 from measure.errors import UserError
 from measure.jitter import machine_jitter
 from measure.simulate import path_poses, render_probe
@@ -77,9 +78,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default), one after the other, or a pool of one thread per camera")
     p.add_argument("--rate", type=float, default=0.0, metavar="HZ",
                    help="feed the tracked frames at this rate, as a camera would (default 0: back to back)")
-    p.add_argument("--memory-frames", type=int, default=0, metavar="N",
+    p.add_argument("--memory-frames", type=number(int, "a whole number", zero=True), default=0, metavar="N",
                    help="also run N tracked frames on the smallest size and report the resident-set growth")
-    p.add_argument("--seed", type=int, default=1, help="seed of the image noise")
+    p.add_argument("--seed", type=seed, default=1, help="seed of the image noise")
     p.set_defaults(func=run)
 
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from measure import paper
+from measure.argtypes import seed
 from measure.cmd_verify import verify
-from measure.errors import UserError
 from measure.stage import EmulatorSettings, StageConfig
 from measure.verify import table
 
@@ -33,14 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser("demo", help="the whole product on the simulated rig, no hardware (what `make demo` runs)",
                        description=__doc__.split("\n\n")[1])
     d.add_argument("--out", default="demo-out", metavar="DIR", help="folder for the outputs (created)")
-    d.add_argument("--seed", type=int, default=0, help="seed of the image noise")
+    d.add_argument("--seed", type=seed, default=0, help="seed of the image noise")
     d.add_argument("--skip-session", action="store_true", help="only the verification experiment")
     d.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.seed < 0:
-        raise UserError(f"--seed must be a whole number >= 0, got {args.seed}")
     out = Path(args.out)
     started = time.perf_counter()
     print("1/3 verification experiment: emulated stage + simulated rig, 10 steps of 10 mm", file=sys.stderr)

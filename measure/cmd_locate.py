@@ -11,10 +11,16 @@ from pathlib import Path
 import numpy as np
 
 from calibration.rig import load_rig
+from measure.argtypes import number, seed
 from measure.errors import UserError
 from measure.images import read_image, write_image
 from probe.centre import METHODS
 from probe.frame import locate_spheres
+
+
+# Largest blur sigma, px, and coordinate or diameter, mm, that `render` takes.
+MAX_BLUR_PX = 50.0
+MAX_SCENE_MM = 1e6
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,9 +30,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("rig", help="rig file (TOML)")
     p.add_argument("images", nargs="+", help="one image per camera, in the rig's camera order")
     p.add_argument("--method", choices=METHODS, default="best", help="centre estimator (default: best)")
-    p.add_argument("--diameter", type=float, metavar="MM", help="sphere diameter, mm (else measured from two views)")
+    p.add_argument("--diameter", type=number(float, "a number of mm"), metavar="MM",
+                   help="sphere diameter, mm (else measured from two views)")
     p.add_argument("--polarity", choices=("auto", "bright", "dark"), default="auto")
-    p.add_argument("--min-radius", type=float, default=8.0, metavar="PX", help="smallest sphere image radius, px")
+    p.add_argument("--min-radius", type=number(float, "a number of px"), default=8.0, metavar="PX",
+                   help="smallest sphere image radius, px")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -36,10 +44,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="sphere centre (world, mm) and diameter (mm); repeatable")
     r.add_argument("--out", required=True, help="folder for <camera>.png")
     r.add_argument("--bits", type=int, choices=(8, 16), default=8)
-    r.add_argument("--blur", type=float, default=0.9, metavar="PX")
-    r.add_argument("--noise", type=float, default=2.0, metavar="DN")
+    # A blur wider than a sphere's image only smears it; far wider takes minutes.
+    r.add_argument("--blur", type=number(float, "a number of px", zero=True, high=MAX_BLUR_PX), default=0.9,
+                   metavar="PX", help="optical blur sigma, px (default 0.9)")
+    r.add_argument("--noise", type=number(float, "a number of DN", zero=True), default=2.0, metavar="DN",
+                   help="read noise sigma, digital numbers (default 2)")
     r.add_argument("--dark", action="store_true", help="dark spheres on a bright background")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=seed, default=0)
     r.set_defaults(func=run_render)
 
 
@@ -56,8 +67,6 @@ def run(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
     if len(args.images) > len(rig):
         raise UserError(f"{len(args.images)} images given, but {args.rig} has {len(rig)} cameras")
-    if args.diameter is not None and not (math.isfinite(args.diameter) and args.diameter > 0):
-        raise UserError(f"--diameter must be a positive number of mm, got {args.diameter}")
     images = [read_image(path, cam) for path, cam in zip(args.images, rig.cameras)]
     frame = locate_spheres(rig, images, method=args.method, diameter_mm=args.diameter,
                            polarity=args.polarity, min_radius_px=args.min_radius)
@@ -113,6 +122,14 @@ def run_render(args: argparse.Namespace) -> int:
             raise UserError(f"--sphere {text!r}: expected X,Y,Z,D in mm") from None
         if not all(map(math.isfinite, (x, y, z, d))) or d <= 0:
             raise UserError(f"--sphere {text!r}: needs finite numbers and a positive diameter")
+        if max(abs(x), abs(y), abs(z), d) > MAX_SCENE_MM:
+            raise UserError(f"--sphere {text!r}: centre and diameter must be within {MAX_SCENE_MM:g} mm")
+        for cam in rig.cameras:
+            centre_cam = cam.to_cam(np.array([[x, y, z]]))[0]
+            if np.linalg.norm(centre_cam) <= 0.5 * d:
+                raise UserError(f"--sphere {text!r}: camera {cam.name!r} is inside the sphere")
+            if centre_cam[2] <= 0:
+                raise UserError(f"--sphere {text!r}: behind camera {cam.name!r}")
         spheres.append(Sphere(np.array([x, y, z]), d))
     settings = RenderSettings(bit_depth=args.bits, blur_sigma_px=args.blur, noise_dn=args.noise,
                               **({"background": 0.85, "foreground": 0.12} if args.dark else {}))

@@ -20,7 +20,7 @@ import numpy as np
 
 from calibration.rig import Rig, write_rig
 from measure import paper
-from measure.errors import UserError
+from measure.errors import UserError, output_folder
 from measure.images import write_image
 
 PARTS = ("fig3", "fig4", "fig5", "stage")
@@ -67,17 +67,6 @@ def parse_only(text: str | None) -> tuple[str, ...]:
         if name not in PARTS:
             raise UserError(f"--only: {name!r} is not one of {', '.join(PARTS)}")
     return tuple(p for p in PARTS if p in names)
-
-
-def _out_dir(text: str) -> Path:
-    out = Path(text)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"--out {out}: cannot be created: {exc.strerror}") from None
-    return out
 
 
 def _rng(seed: int, part: str) -> np.random.Generator:
@@ -430,7 +419,7 @@ def run_paper(args: argparse.Namespace) -> int:
     parts = parse_only(args.only)
     trials = _integer(args.trials, "--trials", minimum=1)
     seed = _integer(args.seed, "--seed", minimum=0)
-    out = _out_dir(args.out)
+    out = output_folder(args.out, "--out")
     started = time.perf_counter()
     written: list[Path] = []
     f3 = f4 = f5 = exp = None

@@ -37,7 +37,8 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from measure.errors import UserError
+from measure.argtypes import seed
+from measure.errors import UserError, output_folder
 
 if TYPE_CHECKING:
     from measure.recording import Recording
@@ -65,7 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="compensate the tip ball's radius (default: on)")
     p.add_argument("--out", metavar="DIR", help="folder for the outputs (default SESSION/review)")
     p.add_argument("--json", action="store_true", help="print features.json instead of the report")
-    p.add_argument("--seed", type=int, default=0, help="seed of the mesh surface sample (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the mesh surface sample (default 0)")
     p.set_defaults(func=run)
 
 
@@ -350,8 +351,7 @@ def write_review(out_dir: str | Path, review: SessionReview, *, limit_mm: float 
     from measure.rerun_log import feature_colour
     from measure.session import POINT_COLUMNS, point_to_row
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(out_dir)
     rec = review.recording
     files = {"review_points_csv": out / "points.csv", "points_ply": out / "points.ply",
              "features_json": out / "features.json", "report": out / "report.txt"}

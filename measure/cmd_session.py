@@ -19,7 +19,6 @@ stdout, so that a program driving ``--trigger stdin`` reads one answer per reque
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from typing import IO, TYPE_CHECKING
@@ -28,6 +27,7 @@ import numpy as np
 
 from calibration.probe_file import load_probe
 from calibration.rig import load_rig
+from measure.argtypes import number, seed
 from measure.cmd_track import add_tracking_options
 from measure.errors import UserError
 from measure.triggers import DEFAULT_FEATURE, DwellTrigger, LineTrigger, SerialTrigger, parse_feature_option
@@ -35,18 +35,6 @@ from probe.pose import PoseOptions
 
 if TYPE_CHECKING:
     from measure.session import FrameReport
-
-
-def _positive(kind: type, what: str, *, allow_zero: bool = False):
-    def parse(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
-            raise argparse.ArgumentTypeError(f"must be {'zero or ' if allow_zero else ''}positive, got {text!r}")
-        return value
-    return parse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -66,19 +54,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--feature", metavar="KIND:NAME[:inside|outside]",
                    help="the current feature at the start (KIND: point, plane, sphere, circle, line, cylinder); "
                         "with --source sim the script's labels are used unless this is given")
-    p.add_argument("--dwell-radius", type=_positive(float, "a number of mm"), default=0.3, metavar="MM",
+    p.add_argument("--dwell-radius", type=number(float, "a number of mm"), default=0.3, metavar="MM",
                    help="dwell trigger: how far the tip may move while held still (default 0.3 mm)")
-    p.add_argument("--dwell-time", type=_positive(float, "a number of seconds", allow_zero=True), default=0.5,
+    p.add_argument("--dwell-time", type=number(float, "a number of seconds", zero=True), default=0.5,
                    metavar="S", help="dwell trigger: how long the tip must be held still (default 0.5 s)")
     p.add_argument("--serial", metavar="PORT", help="serial trigger: the foot-switch's port")
     p.add_argument("--resume", action="store_true", help="continue the session in --out")
     p.add_argument("--connect", metavar="ADDR", help="also stream to a running rerun viewer (HOST:PORT or URL)")
-    p.add_argument("--frames", type=_positive(int, "a whole number"), metavar="N", help="stop after N frames")
-    p.add_argument("--image-every", type=_positive(int, "a whole number", allow_zero=True), default=1, metavar="N",
+    p.add_argument("--frames", type=number(int, "a whole number"), metavar="N", help="stop after N frames")
+    p.add_argument("--image-every", type=number(int, "a whole number", zero=True), default=1, metavar="N",
                    help="log the camera images of every N-th frame to the recording (0: none; default 1)")
-    p.add_argument("--max-rms", type=float, default=PoseOptions.max_rms_mm, metavar="MM",
+    p.add_argument("--max-rms", type=number(float, "a number of mm"), default=PoseOptions.max_rms_mm, metavar="MM",
                    help="gate on the pose fit residual, mm")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulated rig (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the simulated rig (default 0)")
     add_tracking_options(p)
     p.set_defaults(func=run)
 
@@ -142,9 +130,11 @@ def run(args: argparse.Namespace) -> int:
     probe = load_probe(args.probe)
     if len(rig) < 2:
         raise UserError(f"{args.rig}: a session needs a rig of two or more cameras")
-    if not (math.isfinite(args.max_rms) and args.max_rms > 0):
-        raise UserError(f"--max-rms must be a positive number of mm, got {args.max_rms}")
     feature = parse_feature_option(args.feature) if args.feature else DEFAULT_FEATURE
+    if args.connect:
+        from measure.rerun_log import grpc_url
+
+        grpc_url(args.connect)  # a bad address is refused before the session's folder is made
     if args.trigger == "serial" and not args.serial:
         raise UserError("--trigger serial needs --serial PORT")
     if args.serial and args.trigger != "serial":

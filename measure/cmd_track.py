@@ -10,6 +10,7 @@ import numpy as np
 
 from calibration.probe_file import load_probe
 from calibration.rig import load_rig
+from measure.argtypes import number
 from measure.errors import UserError
 from measure.images import read_image
 from measure.sources import SequenceSource
@@ -25,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("probe", help="probe file (TOML)")
     p.add_argument("images", nargs="*", help="one image per camera, in the rig's camera order")
     p.add_argument("--sequence", metavar="DIR", help="a recorded sequence: one sub-folder per camera")
-    p.add_argument("--max-rms", type=float, default=PoseOptions.max_rms_mm, metavar="MM",
+    p.add_argument("--max-rms", type=number(float, "a number of mm"), default=PoseOptions.max_rms_mm, metavar="MM",
                    help="gate on the fit residual, mm")
     p.add_argument("--json", action="store_true", help="print one JSON object per frame")
     add_tracking_options(p, applies_to="--sequence: ")

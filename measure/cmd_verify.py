@@ -13,7 +13,8 @@ import numpy as np
 from calibration.rig import load_rig, write_rig
 from measure import paper
 from measure.cmd_paper import plot_stage_tracks
-from measure.errors import UserError
+from measure.argtypes import number, seed
+from measure.errors import UserError, output_folder
 from measure.verify import RecordedStops, SimulatedBall, check_path, run_verification, table, write_rerun
 
 
@@ -30,10 +31,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", metavar="RIG.toml", help="rig file (default for the simulated rig: the paper-like rig)")
     p.add_argument("--source", default="sim", help="sim (simulated rig) or camera:I,J (live cameras)")
     p.add_argument("--frames", metavar="DIR", help="offline: a recorded sequence, one frame per stop")
-    p.add_argument("--steps", type=int, default=paper.STAGE_STEPS)
-    p.add_argument("--step", type=float, default=paper.STAGE_STEP_MM, metavar="MM")
-    p.add_argument("--start", type=float, default=0.0, metavar="MM", help="stage position of the first stop")
-    p.add_argument("--seed", type=int, default=0, help="image noise of the simulated rig")
+    p.add_argument("--steps", type=number(int, "a whole number"), default=paper.STAGE_STEPS)
+    p.add_argument("--step", type=number(float, "a number of mm", negative=True), default=paper.STAGE_STEP_MM,
+                   metavar="MM")
+    p.add_argument("--start", type=number(float, "a number of mm", negative=True), default=0.0, metavar="MM",
+                   help="stage position of the first stop")
+    p.add_argument("--seed", type=seed, default=0, help="image noise of the simulated rig")
     p.add_argument("--out", default="verify-out", metavar="DIR")
     p.add_argument("--json", action="store_true", help="print report.json's content instead of the table")
     p.set_defaults(func=run)
@@ -58,7 +61,7 @@ def verify(*, config, rig, source_spec: str, out: Path, steps: int, step_mm: flo
 
     Returns the `VerificationResult` and the files written.
     """
-    out.mkdir(parents=True, exist_ok=True)
+    output_folder(out)
     kept: list = []
     emulator = stage = None
     try:
@@ -82,9 +85,9 @@ def verify(*, config, rig, source_spec: str, out: Path, steps: int, step_mm: flo
                                       true_position=emulator.position_mm if emulator is not None else None)
                 source, truth = ball, (lambda: ball.truths)
             elif source_spec.startswith("camera:"):
-                from measure.sources import open_source
+                from measure.sources import camera_source
 
-                source, truth = _LiveStops(open_source(source_spec, rig)), None
+                source, truth = _LiveStops(camera_source(source_spec, rig)), None
             else:
                 raise UserError(f"--source {source_spec!r}: expected sim or camera:I,J")
         result = run_verification(rig, source, stage=stage, steps=steps, step_mm=step_mm, start_mm=start_mm,
@@ -110,8 +113,10 @@ def verify(*, config, rig, source_spec: str, out: Path, steps: int, step_mm: flo
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.steps < 1 or not (math.isfinite(args.step) and args.step != 0):
-        raise UserError(f"--steps must be at least 1 and --step a non-zero number of mm (got {args.steps}, {args.step})")
+    if args.step == 0:
+        raise UserError("--step must not be 0 mm")
+    if args.source != "sim" and not args.source.startswith("camera:"):
+        raise UserError(f"--source {args.source!r}: expected sim or camera:I,J")
     config = None
     if args.frames:
         if args.rig is None:

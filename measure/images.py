@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 
 from calibration.camera import Camera
-from measure.errors import UserError
+from measure.errors import UserError, output_folder
 
 
 @contextlib.contextmanager
-def _quiet_stderr():
-    """Silence codec libraries that write warnings straight to fd 2 (libpng, libjpeg)."""
+def quiet_stderr():
+    """Silence C libraries that write warnings straight to fd 2 (libpng, libjpeg, video back-ends, RPly)."""
     try:
         saved = os.dup(2)
     except OSError:
@@ -52,7 +52,7 @@ def read_image(path: str | Path, camera: Camera | None = None) -> np.ndarray:
         raise UserError(f"{path}: truncated PNG file")
     if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-4:]:
         raise UserError(f"{path}: truncated JPEG file")
-    with _quiet_stderr():
+    with quiet_stderr():
         image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise UserError(f"{path}: not an image OpenCV can decode")
@@ -70,6 +70,6 @@ def read_image(path: str | Path, camera: Camera | None = None) -> np.ndarray:
 def write_image(path: str | Path, image: np.ndarray) -> None:
     """Write an image losslessly (PNG keeps 16 bit)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    output_folder(path.parent)
     if not cv2.imwrite(str(path), image):
         raise UserError(f"{path}: cannot write image")

@@ -61,6 +61,7 @@ import open3d as o3d
 import open3d.core as o3c
 
 from measure.errors import UserError
+from measure.images import quiet_stderr
 
 log = logging.getLogger(__name__)
 
@@ -130,14 +131,15 @@ def load_mesh(path) -> o3d.geometry.TriangleMesh:
     ------
     UserError
         The file is missing, has another suffix, is unreadable, has no
-        triangles or has non-finite vertices (the message names the file).
+        triangles, has non-finite vertices or no area (the message names the file).
     """
     path = Path(path)
     if not path.is_file():
         raise UserError(f"mesh file {path}: not found")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise UserError(f"mesh file {path}: suffix {path.suffix!r} is not one of {', '.join(MESH_SUFFIXES)}")
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+    # RPly writes its complaints straight to fd 2, past open3d's verbosity.
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), quiet_stderr():
         try:
             mesh = o3d.io.read_triangle_mesh(str(path))
         except Exception as exc:  # open3d raises RuntimeError on some malformed files
@@ -147,6 +149,8 @@ def load_mesh(path) -> o3d.geometry.TriangleMesh:
     if not np.all(np.isfinite(np.asarray(mesh.vertices))):
         raise UserError(f"mesh file {path}: non-finite vertex coordinates")
     mesh.remove_duplicated_vertices()
+    if not mesh.get_surface_area() > 0:
+        raise UserError(f"mesh file {path}: its triangles have no area")
     mesh.compute_triangle_normals()
     log.info("mesh %s: %d vertices, %d triangles, watertight %s", path, len(mesh.vertices),
              len(mesh.triangles), mesh.is_watertight())

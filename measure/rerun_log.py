@@ -49,6 +49,7 @@ import logging
 import os
 import queue
 import threading
+import urllib.parse
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,6 +62,7 @@ import rerun.blueprint as rrb
 
 from calibration.probe_file import ProbeGeometry
 from calibration.rig import Rig
+from measure.errors import UserError
 
 if TYPE_CHECKING:
     from measure.session import TakenPoint
@@ -143,11 +145,24 @@ def default_blueprint(rig: Rig) -> rrb.Blueprint:
     )
 
 
+# The schemes of a viewer's URL.
+VIEWER_SCHEMES = ("rerun", "rerun+http", "rerun+https")
+
+
 def grpc_url(address: str) -> str:
-    """A viewer address (``HOST:PORT`` or a full ``rerun+http://`` URL) as a gRPC URL."""
-    if "://" in address:
-        return address
-    return f"rerun+http://{address}/proxy"
+    """A viewer address (``HOST:PORT`` or a full ``rerun+http://`` URL) as a gRPC URL; a
+    `UserError` naming it when it is neither."""
+    url = address if "://" in address else f"rerun+http://{address}/proxy"
+    parts = urllib.parse.urlsplit(url)
+    try:
+        port = parts.port
+    except ValueError:
+        port = -1
+    host = parts.hostname or ""
+    if (parts.scheme not in VIEWER_SCHEMES or not host or any(c.isspace() for c in host) or port == -1
+            or ("://" not in address and port is None)):
+        raise UserError(f"--connect {address!r}: expected HOST:PORT or a URL of {', '.join(VIEWER_SCHEMES)}")
+    return url
 
 
 def _matrix_parts(transform: np.ndarray) -> dict:

@@ -43,7 +43,7 @@ import numpy as np
 
 from calibration.probe_file import ProbeGeometry
 from calibration.rig import Rig
-from measure.errors import UserError
+from measure.errors import UserError, output_folder
 from measure.rerun_log import LogOptions, SessionLog
 from measure.triggers import (DEFAULT_FEATURE, BadCommand, Command, Feature, Quit, SetFeature, TakePoint,
                               Trigger)
@@ -334,7 +334,7 @@ class Session:
         self.on_frame = on_frame
         self.out_dir = Path(out_dir)
         if not resume:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
+            output_folder(self.out_dir)
         points_path = self.out_dir / POINTS_FILE
         meta_path = self.out_dir / SESSION_FILE
         previous: list[TakenPoint] = []

@@ -29,7 +29,7 @@ import numpy as np
 
 from calibration.rig import Rig
 from measure.errors import UserError
-from measure.images import read_image
+from measure.images import quiet_stderr, read_image
 from probe.shared import SharedPool
 
 if TYPE_CHECKING:
@@ -189,7 +189,9 @@ class CameraSource:
         self.rig = rig
         self._captures = []
         for dev, cam in zip(devices, rig.cameras):
-            cap = cv2.VideoCapture(dev)
+            # The back-ends' own warnings on a missing device would come before the one line below.
+            with quiet_stderr():
+                cap = cv2.VideoCapture(dev)
             if not cap.isOpened():
                 self.close()
                 raise UserError(f"camera {dev} (for {cam.name!r}): cannot be opened")
@@ -253,9 +255,14 @@ def open_source(spec: str, rig: Rig, probe: "ProbeGeometry", *, rng: np.random.G
             raise UserError("--source seq:DIR needs a folder")
         return SequenceSource(spec[4:], rig)
     if spec.startswith("camera:"):
-        try:
-            devices = [int(t) for t in spec[7:].split(",")]
-        except ValueError:
-            raise UserError(f"--source {spec!r}: expected camera:INDEX,INDEX (OpenCV device numbers)") from None
-        return CameraSource(devices, rig)
+        return camera_source(spec, rig)
     raise UserError(f"--source {spec!r}: expected sim, seq:DIR or camera:0,1")
+
+
+def camera_source(spec: str, rig: Rig) -> "CameraSource":
+    """The live cameras of ``--source camera:I,J`` (OpenCV device numbers, rig order)."""
+    try:
+        devices = [int(t) for t in spec[len("camera:"):].split(",")]
+    except ValueError:
+        raise UserError(f"--source {spec!r}: expected camera:INDEX,INDEX (OpenCV device numbers)") from None
+    return CameraSource(devices, rig)

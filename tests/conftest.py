@@ -36,6 +36,17 @@ def shared_data() -> Path:
     return Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
+def one_line_error(code: int, err: str, *needles: str) -> None:
+    """A refused command: exit 2, one line on stderr in the product's form, holding each needle."""
+    assert code == 2, (code, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("spherecmm: error: "), err
+    assert "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+
+
 def unit(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     return v / np.linalg.norm(v, axis=-1, keepdims=True)

@@ -23,6 +23,7 @@ from calibration.camera import Camera
 from calibration.cameras import (BoardDetection, CameraCalibrationError, _orient_chessboard, calibrate_cameras,
                                  calibrate_mono, detect_board, detect_boards, triangulate_linear)
 from calibration.rig import load_rig
+from conftest import one_line_error
 from measure.cli import main
 from probe.stereo import triangulate
 
@@ -57,16 +58,6 @@ def scaled_rig_cameras(width_px: int) -> list[Camera]:
                           (c.cx + 0.5) * s - 0.5, (c.cy + 0.5) * s - 0.5, dist=c.dist[: c.dist_length],
                           rotation=c.rotation, translation_mm=c.translation_mm, dist_length=c.dist_length))
     return out
-
-
-def one_line_error(code: int, err: str, *needles: str) -> None:
-    assert code == 2
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("spherecmm: error: ")
-    assert "Traceback" not in err
-    for needle in needles:
-        assert needle in lines[0], lines[0]
 
 
 def run_cli(argv, capsys):

@@ -13,6 +13,7 @@ import pytest
 from calibration.poses import write_pose_csv
 from calibration.probe_file import load_probe
 from calibration.tip import simulate_pivot_sweep
+from conftest import one_line_error
 from measure.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -41,12 +42,8 @@ def run(argv, capsys) -> tuple[int, str, str]:
 
 
 def assert_one_line_error(code: int, out: str, err: str, *fragments: str) -> None:
-    assert code == 2
     assert out == ""
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("spherecmm: error: "), err
-    for f in fragments:
-        assert f in lines[0], (f, lines[0])
+    one_line_error(code, err, *fragments)
 
 
 def test_json_is_exactly_one_object(sweep_csv, capsys):

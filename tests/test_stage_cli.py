@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import one_line_error
 from measure.cli import main
 from measure.errors import ConfigError
 from measure.stage import GrblEmulator, ZaberEmulator, load_stage_config, open_stage
@@ -43,16 +44,6 @@ def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
     code = main(["stage", *argv])
     out, err = capsys.readouterr()
     return code, out, err
-
-
-def assert_one_line_error(code: int, err: str, *fragments: str) -> None:
-    assert code != 0
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("spherecmm: error: ")
-    assert "Traceback" not in err
-    for fragment in fragments:
-        assert fragment in lines[0]
 
 
 # ------------------------------------------------------------------ stage file
@@ -119,9 +110,9 @@ def test_a_move_outside_the_limits_is_one_line_and_sends_nothing(tmp_path, capsy
     with ZaberEmulator(load_stage_config(path)) as emulator:
         code, out, err = run_cli(capsys, "--config", path, "--port", emulator.device_path, "move", "25")
         assert out == ""
-        assert_one_line_error(code, err, "outside the travel limits [0, 20] mm", "nothing was sent")
+        one_line_error(code, err, "outside the travel limits [0, 20] mm", "nothing was sent")
         code, out, err = run_cli(capsys, "--config", path, "--port", emulator.device_path, "move", "nan")
-        assert_one_line_error(code, err, "finite")
+        one_line_error(code, err, "finite")
         time.sleep(0.05)
         assert emulator.received() == []
 
@@ -136,7 +127,7 @@ def test_a_silent_device_is_one_line_within_the_timeout(tmp_path, capsys, protoc
         code, out, err = run_cli(capsys, "--config", path, "--port", emulator.device_path, "position", "--json")
         assert time.monotonic() - start < 1.5
         assert out == ""
-        assert_one_line_error(code, err, "no reply", "within 0.3 s")
+        one_line_error(code, err, "no reply", "within 0.3 s")
 
 
 def test_bad_input_is_one_line(tmp_path, capsys):
@@ -152,7 +143,7 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     for argv, fragments in cases:
         code, out, err = run_cli(capsys, *argv)
         assert out == ""
-        assert_one_line_error(code, err, *fragments)
+        one_line_error(code, err, *fragments)
 
 
 # ------------------------------------------------------------------ `spherecmm stage emulate` as a process

@@ -248,6 +248,13 @@ def _pop_bools(table: Table, names: dict[str, bool]) -> tuple[Table, dict[str, b
     return Table(data, table.where), out
 
 
+# Bounds of the stage file's line settings: the fastest serial rate a Linux port takes, and waits
+# past which a stage is not coming back.
+MAX_BAUD = 4_000_000
+MAX_TIMEOUT_S = 3600.0
+MAX_MOTION_TIMEOUT_S = 86400.0
+
+
 def load_stage_config(path: str | Path) -> StageConfig:
     """Read a stage file (TOML) into a `StageConfig`.
 
@@ -270,9 +277,9 @@ def load_stage_config(path: str | Path) -> StageConfig:
     top = Table(read_toml(path), str(path))
     protocol = top.str("protocol", choices=PROTOCOLS)
     port = top.str("port") if top.has("port") else None
-    baud = top.integer("baud", 115200, positive=True)
-    timeout_s = top.number("timeout_s", 1.0, positive=True)
-    motion_timeout_s = top.number("motion_timeout_s", 60.0, positive=True)
+    baud = top.integer("baud", 115200, positive=True, maximum=MAX_BAUD)
+    timeout_s = top.number("timeout_s", 1.0, positive=True, maximum=MAX_TIMEOUT_S)
+    motion_timeout_s = top.number("motion_timeout_s", 60.0, positive=True, maximum=MAX_MOTION_TIMEOUT_S)
     mm_per_unit = top.number("mm_per_unit", positive=True)
 
     travel = top.table("travel")
