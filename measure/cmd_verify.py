@@ -61,6 +61,8 @@ def verify(*, config, rig, source_spec: str, out: Path, steps: int, step_mm: flo
 
     Returns the `VerificationResult` and the files written.
     """
+    if frames_dir is None and source_spec != "sim" and not source_spec.startswith("camera:"):
+        raise UserError(f"--source {source_spec!r}: expected sim or camera:I,J")
     output_folder(out)
     kept: list = []
     emulator = stage = None
@@ -84,12 +86,10 @@ def verify(*, config, rig, source_spec: str, out: Path, steps: int, step_mm: flo
                 ball = simulated_ball(rig, start_mm=start_mm, step_mm=step_mm, seed=seed,
                                       true_position=emulator.position_mm if emulator is not None else None)
                 source, truth = ball, (lambda: ball.truths)
-            elif source_spec.startswith("camera:"):
+            else:
                 from measure.sources import camera_source
 
                 source, truth = _LiveStops(camera_source(source_spec, rig)), None
-            else:
-                raise UserError(f"--source {source_spec!r}: expected sim or camera:I,J")
         result = run_verification(rig, source, stage=stage, steps=steps, step_mm=step_mm, start_mm=start_mm,
                                   truth=truth, on_stop=lambda i, pos, images, located: kept.append(images),
                                   progress=_progress)
@@ -115,8 +115,6 @@ def verify(*, config, rig, source_spec: str, out: Path, steps: int, step_mm: flo
 def run(args: argparse.Namespace) -> int:
     if args.step == 0:
         raise UserError("--step must not be 0 mm")
-    if args.source != "sim" and not args.source.startswith("camera:"):
-        raise UserError(f"--source {args.source!r}: expected sim or camera:I,J")
     config = None
     if args.frames:
         if args.rig is None:
@@ -127,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
         from measure.stage import load_stage_config
 
         config = load_stage_config(args.stage)
-        if args.source != "sim" and args.rig is None:
+        if args.source.startswith("camera:") and args.rig is None:
             raise UserError("live cameras need --rig RIG.toml")
     rig = load_rig(args.rig) if args.rig else paper.stage_rig()
     result, files = verify(config=config, rig=rig, source_spec=args.source, out=Path(args.out), steps=args.steps,
